@@ -1,0 +1,70 @@
+"""Zenoh key expressions. Every key carries the cell id: a plant runs many cells on one network.
+
+Layout: ``cell/<cell_id>/<device>/<topic>``; device commands are queryables under
+``cell/<cell_id>/<device>/cmd/<verb>``; presence is a liveliness token at
+``cell/<cell_id>/<device>/alive``; operator commands under ``cell/<cell_id>/ctl/<verb>``.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+from cellctl.errors import ConfigError
+
+DEVICES = ("arm", "hand", "camera")
+CTL_VERBS = ("start", "stop", "abort", "status", "reset")
+_CELL_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$")
+
+
+def check_cell_id(cell_id: str) -> str:
+    if not _CELL_ID.match(cell_id):
+        raise ConfigError(
+            f"cell_id {cell_id!r} is not a valid key chunk: use letters, digits, '-' or '_' "
+            "(no '/', '*', '$' or spaces), at most 64 characters",
+            field="cell_id",
+        )
+    return cell_id
+
+
+@dataclass(frozen=True)
+class Keys:
+    cell_id: str
+
+    def __post_init__(self) -> None:
+        check_cell_id(self.cell_id)
+
+    @property
+    def root(self) -> str:
+        return f"cell/{self.cell_id}"
+
+    def topic(self, device: str, topic: str) -> str:
+        return f"{self.root}/{device}/{topic}"
+
+    def cmd(self, device: str, verb: str) -> str:
+        return f"{self.root}/{device}/cmd/{verb}"
+
+    def alive(self, device: str) -> str:
+        return f"{self.root}/{device}/alive"
+
+    @property
+    def alive_all(self) -> str:
+        return f"{self.root}/*/alive"
+
+    def ctl(self, verb: str) -> str:
+        return f"{self.root}/ctl/{verb}"
+
+    @property
+    def ctl_events(self) -> str:
+        return f"{self.root}/ctl/events"
+
+    def teleop(self, topic: str) -> str:
+        return f"{self.root}/teleop/{topic}"
+
+    def device_of(self, key: str) -> str | None:
+        """The device chunk of a key under this cell, or None if the key is not ours."""
+        prefix = self.root + "/"
+        if not key.startswith(prefix):
+            return None
+        rest = key[len(prefix):]
+        return rest.split("/", 1)[0] or None
