@@ -17,6 +17,11 @@ app = typer.Typer(
 )
 
 
+@app.callback()
+def _root() -> None:
+    """Robot cell that learns to grasp compliant food from demonstrations."""
+
+
 def _register() -> None:
     from cellctl import ops_cli
     from drivers import cli as drivers_cli
@@ -28,25 +33,27 @@ def _register() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Entry point. A CellError becomes one clear line on stderr and exit code 2 (no traceback)."""
     _register()
     try:
-        app(args=argv, standalone_mode=False)
+        app(args=argv, prog_name="cellctl")
+    except SystemExit as ex:
+        return int(ex.code or 0) if not isinstance(ex.code, str) else 1
     except CellError as err:
         typer.echo(f"error: {err.message}", err=True)
         return 2
-    except typer.Exit as ex:
-        return int(ex.exit_code or 0)
-    except typer.Abort:
-        typer.echo("aborted", err=True)
+    except KeyboardInterrupt:
+        typer.echo("interrupted", err=True)
         return 130
-    except Exception as err:  # click usage errors
-        import click
-
-        if isinstance(err, click.ClickException):
-            err.show()
-            return int(err.exit_code)
-        raise
     return 0
+
+
+@app.command("version")
+def version() -> None:
+    """Print the cellctl version."""
+    from cellctl import __version__
+
+    typer.echo(__version__)
 
 
 if __name__ == "__main__":
