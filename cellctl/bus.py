@@ -123,10 +123,8 @@ class Inbox:
         self._sub = session.declare_subscriber(key, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:  # zenoh thread: hand off only
-        try:
+        with contextlib.suppress(RuntimeError):  # loop closed during shutdown
             self.loop.call_soon_threadsafe(self._put, sample)
-        except RuntimeError:  # loop closed during shutdown
-            pass
 
     def _put(self, sample: zenoh.Sample) -> None:
         if self.queue.full():
@@ -227,10 +225,8 @@ class Service:
         self._q = session.declare_queryable(key, self._on_query, complete=complete)
 
     def _on_query(self, q: zenoh.Query) -> None:  # zenoh thread: hand off only
-        try:
+        with contextlib.suppress(RuntimeError):
             self.loop.call_soon_threadsafe(self._spawn, q)
-        except RuntimeError:
-            pass
 
     def _spawn(self, q: zenoh.Query) -> None:
         task = self.loop.create_task(self._serve(q))
@@ -275,10 +271,8 @@ class Liveliness:
 
     def _on_sample(self, sample: zenoh.Sample) -> None:  # zenoh thread: hand off only
         alive = sample.kind == zenoh.SampleKind.PUT
-        try:
+        with contextlib.suppress(RuntimeError):
             self.loop.call_soon_threadsafe(self.queue.put_nowait, (str(sample.key_expr), alive))
-        except RuntimeError:
-            pass
 
     def undeclare(self) -> None:
         with contextlib.suppress(Exception):

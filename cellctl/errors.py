@@ -1,4 +1,4 @@
-"""The error tree. Translate at the boundary (``raise X(...) from err``); keep context as attributes.
+"""The error tree. Translate at the boundary (``raise X(...) from err``); keep context as attrs.
 
 Every message says what to do about it, because the reader is an operator or an integrator.
 """

@@ -55,7 +55,7 @@ def rot_z(a: float) -> Array:
 
 
 def top_grasp_rotation(closing_angle: float) -> Array:
-    """Tool pointing straight down (d1 = -z), closing axis at ``closing_angle`` in the table plane."""
+    """Tool straight down (d1 = -z), closing axis at ``closing_angle`` in the table plane."""
     d1 = np.array([0.0, 0.0, -1.0])
     d2 = np.array([np.cos(closing_angle), np.sin(closing_angle), 0.0])
     return np.column_stack([d2, np.cross(d1, d2), d1])
