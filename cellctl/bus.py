@@ -182,7 +182,8 @@ async def query(session: zenoh.Session, key: str, request: Message | None, reply
         for reply in replies:
             if reply.ok is not None:
                 return "ok", reply.ok.payload.to_bytes()
-            return "err", reply.err.payload.to_bytes()
+            if reply.err is not None:
+                return "err", reply.err.payload.to_bytes()
         return None
 
     try:
