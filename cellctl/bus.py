@@ -251,7 +251,7 @@ class Service:
 
     def _reply(self, q: zenoh.Query, out: bytes) -> None:
         try:
-            q.reply(q.key_expr, out, priority=PRIO_CONTROL)
+            q.reply(q.key_expr, out)
         finally:
             with contextlib.suppress(Exception):
                 q.drop()
