@@ -1,0 +1,471 @@
+"""The ReFlex bridge: the 40 Hz sample loop over any ``Hand`` backend, with close-until-threshold
+enforced here, at the edge (on the Pi), never through a round trip to the cell PC.
+
+Close until threshold (paper §V-C, DESIGN "The cycle"):
+
+1. optionally pre-curl the fingers to the finger configuration ``flex_start`` and set the
+   preshape, then close every finger at ``speed``; a finger that shows contact drops to
+   ``final_speed`` (the slower final approach bounds the overshoot between 25 ms samples);
+2. in every tactile sample compute each finger's significant pressure (mean of its values at or
+   above 70 % of its maximum — the same number as :func:`drivers.reflex.tactile.
+   significant_pressure`); in the **same sample** in which ANY finger reaches its threshold the
+   whole gripper stops closing (the paper: "when the significant pressure threshold is met in one
+   of its fingers, the gripper stops closing");
+3. the hard ``ceiling`` is never passed: a sensor at or above it stops at once, and the close stops
+   predictively when the next sample at the current rate of rise would reach it. A sensor at the
+   saturation level (127 counts) can no longer show how hard it is pressed, so it counts as at the
+   ceiling;
+4. after the stop the bridge keeps watching a few samples while the fingers come to rest and
+   reports the peak significant pressure seen (``peak_after_stop``) and the overshoot.
+
+The per-sample work is plain Python over one ``tolist()`` of the 3×9 array: at this size it is
+several times faster than numpy (whose per-call overhead dominates 27 values) and allocates only
+the list (see bench/bench_bridge.py).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from cellctl import log
+from cellctl.clock import Clock
+from cellctl.errors import CommandRefused, ConfigError, DeviceError
+from drivers.base import Hand
+from drivers.messages import N_FINGERS, Ack, CloseCommand, CloseResult, HandCommand, TactileSample
+from drivers.reflex.tactile import SIGNIFICANT_FRACTION
+
+# Actions the per-sample step asks the loop to perform (ints: no allocation per sample).
+NONE, STOP, SET_VELOCITY, SET_POSITION = 0, 1, 2, 3
+
+# Close phases.
+PRECURL, CLOSING, SETTLING, DONE = 0, 1, 2, 3
+
+SATURATION = 127.0  # raw counts where a TakkTile sensor saturates (public ReFlex sim uses 127)
+
+
+@dataclass
+class BridgeConfig:
+    # raw counts: a finger whose highest sensor reads at least this has contact (the slower
+    # final approach starts); used besides the backend's own contact flags
+    contact_level: float = 5.0
+    # samples ahead the ceiling is predicted at the current rate of rise (1 = "the next sample")
+    ceiling_lookahead: float = 1.0
+    # raw counts at which a sensor saturates: at or above it the reading is treated as ceiling
+    saturation: float = SATURATION
+    # samples watched after the stop while the fingers come to rest (peak_after_stop)
+    settle_samples: int = 3
+    # rad: pre-curl / preshape counts as reached within this of its target
+    precurl_tolerance: float = 0.05
+    # s (sample time): stop waiting for the pre-curl and start closing after this long
+    precurl_timeout: float = 1.5
+    # s (bridge clock): no sample for this long during a close → stop the hand and fail the close
+    stall_timeout: float = 0.2
+
+    def __post_init__(self) -> None:
+        for name in ("contact_level", "ceiling_lookahead", "saturation", "precurl_tolerance",
+                     "precurl_timeout", "stall_timeout"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
+                raise ConfigError(f"hand.node.{name} must be a number >= 0, got {v!r}",
+                                  field=f"hand.node.{name}")
+        if self.stall_timeout <= 0 or self.saturation <= 0:
+            raise ConfigError("hand.node.stall_timeout and saturation must be > 0",
+                              field="hand.node.stall_timeout")
+        if not isinstance(self.settle_samples, int) or not 0 <= self.settle_samples <= 100:
+            raise ConfigError("hand.node.settle_samples must be an int in 0..100",
+                              field="hand.node.settle_samples")
+
+
+def significant_pressure_rows(rows: list[list[float]], out: list[float],
+                              maxima: list[float]) -> None:
+    """Significant pressure of each finger from nested lists (paper §V-C), into ``out``;
+    each finger's maximum into ``maxima``. Same numbers as ``tactile.significant_pressure``."""
+    frac = SIGNIFICANT_FRACTION
+    for k in range(N_FINGERS):
+        row = rows[k]
+        m = max(row)
+        maxima[k] = m
+        if m <= 0.0:
+            out[k] = 0.0
+            continue
+        lim = frac * m
+        total = 0.0
+        count = 0
+        for v in row:
+            if v >= lim:
+                total += v
+                count += 1
+        out[k] = total / count
+
+
+class CloseRun:
+    """The state of one close: fed one sample at a time by the bridge loop."""
+
+    def __init__(self, cmd: CloseCommand, cfg: BridgeConfig, latest: TactileSample | None
+                 ) -> None:
+        self.cmd = cmd
+        self.cfg = cfg
+        self.thr = [float(t) for t in cmd.thresholds]
+        # a saturated sensor cannot show whether it passed the ceiling: saturation caps it
+        self.ceiling = min(float(cmd.ceiling), cfg.saturation)
+        self.speed = float(cmd.speed)
+        self.final_speed = min(float(cmd.final_speed), self.speed)
+        self.phase = -1  # not started: the first sample issues the first command
+        self.t0 = 0.0
+        self.t_phase = 0.0
+        self.fast = [True] * N_FINGERS
+        self.velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        cur_flex = [0.0] * N_FINGERS if latest is None else [float(f) for f in latest.flex]
+        cur_pre = 0.0 if latest is None else float(latest.preshape)
+        self.target_flex: tuple[float, float, float] = (
+            (cmd.flex_start, cmd.flex_start, cmd.flex_start) if cmd.flex_start is not None
+            else (cur_flex[0], cur_flex[1], cur_flex[2]))
+        self.target_pre = cmd.preshape if cmd.preshape is not None else cur_pre
+        self.precurl = cmd.flex_start is not None or cmd.preshape is not None
+        self.spt = [0.0] * N_FINGERS
+        self.maxima = [0.0] * N_FINGERS
+        self.prev_max: list[float] | None = None
+        self.samples = 0
+        self.reason = ""
+        self.finger = -1
+        self.stop_sample: TactileSample | None = None
+        self.stop_spt = [0.0] * N_FINGERS
+        self.peak = [0.0] * N_FINGERS
+        self.settled = 0
+        self.result: CloseResult | None = None
+        self.error: BaseException | None = None
+        self.done = asyncio.Event()
+
+    # ------------------------------------------------------------------ per sample
+
+    def step(self, s: TactileSample) -> int:
+        """Process one sample; return the action the loop must issue now (before publishing)."""
+        rows = s.pressure.tolist()
+        spt = self.spt
+        mx = self.maxima
+        significant_pressure_rows(rows, spt, mx)
+        if self.phase == SETTLING:
+            return self._settle(s)
+        if self.phase == DONE:
+            return NONE
+        self.samples += 1
+        if self.phase < 0:
+            self.t0 = self.t_phase = s.stamp
+        # --- stop decisions, in order of precedence (safety first)
+        ceiling = self.ceiling
+        thr = self.thr
+        hard = -1
+        hard_v = 0.0
+        for k in range(N_FINGERS):
+            if mx[k] >= ceiling and mx[k] > hard_v:
+                hard, hard_v = k, mx[k]
+        if hard >= 0:
+            return self._stop(s, "ceiling", hard)
+        # several fingers in one sample: report the one furthest past its own threshold
+        # (ties: the lowest index)
+        best = -1
+        best_ratio = 0.0
+        for k in range(N_FINGERS):
+            r = spt[k] / thr[k]
+            if r >= 1.0 and r > best_ratio:
+                best, best_ratio = k, r
+        if best >= 0:
+            return self._stop(s, "threshold", best)
+        prev = self.prev_max
+        if prev is not None:
+            la = self.cfg.ceiling_lookahead
+            for k in range(N_FINGERS):
+                rise = mx[k] - prev[k]
+                if rise > 0.0 and mx[k] + la * rise >= ceiling:
+                    return self._stop(s, "ceiling", k)
+            prev[0], prev[1], prev[2] = mx[0], mx[1], mx[2]
+        else:
+            self.prev_max = [mx[0], mx[1], mx[2]]
+        if s.stamp - self.t0 >= self.cmd.timeout:
+            return self._stop(s, "timeout", -1)
+        # --- motion
+        if self.phase < 0:
+            if self.precurl:
+                self.phase = PRECURL
+                return SET_POSITION
+            return self._start_closing(s)
+        if self.phase == PRECURL:
+            tol = self.cfg.precurl_tolerance
+            flex = s.flex.tolist()
+            reached = abs(s.preshape - self.target_pre) <= tol
+            if reached and self.cmd.flex_start is not None:
+                f0 = self.cmd.flex_start
+                reached = all(abs(f - f0) <= tol for f in flex)
+            if reached or s.stamp - self.t_phase >= self.cfg.precurl_timeout:
+                return self._start_closing(s)
+            return NONE
+        # CLOSING: a finger that touches drops to the final approach speed
+        changed = False
+        level = self.cfg.contact_level
+        fast = self.fast
+        contact = None
+        for k in range(N_FINGERS):
+            if fast[k]:
+                if mx[k] >= level:
+                    fast[k] = False
+                    changed = True
+                else:
+                    if contact is None:
+                        contact = s.contact.tolist()
+                    if any(contact[k]):
+                        fast[k] = False
+                        changed = True
+        if changed:
+            self._set_velocity()
+            return SET_VELOCITY
+        return NONE
+
+    def _start_closing(self, s: TactileSample) -> int:
+        self.phase = CLOSING
+        self.t_phase = s.stamp
+        level = self.cfg.contact_level
+        contact = s.contact.tolist()
+        for k in range(N_FINGERS):
+            self.fast[k] = not (self.maxima[k] >= level or any(contact[k]))
+        self._set_velocity()
+        return SET_VELOCITY
+
+    def _set_velocity(self) -> None:
+        f, sl = self.speed, self.final_speed
+        fa = self.fast
+        self.velocity = (f if fa[0] else sl, f if fa[1] else sl, f if fa[2] else sl)
+
+    def _stop(self, s: TactileSample, reason: str, finger: int) -> int:
+        self.reason = reason
+        self.finger = finger
+        self.stop_sample = s
+        self.stop_spt[:] = self.spt
+        self.peak[:] = self.spt
+        self.phase = SETTLING
+        if self.cfg.settle_samples == 0:
+            self._finish()
+        return STOP
+
+    def _settle(self, s: TactileSample) -> int:
+        spt, peak = self.spt, self.peak
+        for k in range(N_FINGERS):
+            if spt[k] > peak[k]:
+                peak[k] = spt[k]
+        self.settled += 1
+        if self.settled >= self.cfg.settle_samples:
+            self._finish()
+        return NONE
+
+    # ------------------------------------------------------------------ outside the loop
+
+    def abort(self, reason: str, latest: TactileSample | None) -> bool:
+        """End the close because of an outside request; False if it already stopped."""
+        if self.phase in (SETTLING, DONE):
+            return False
+        if latest is None:
+            self.reason, self.finger, self.phase = reason, -1, SETTLING
+            self.fail(DeviceError("hand close stopped before any tactile sample arrived",
+                                  device="hand", reason=reason))
+            return True
+        if self.phase < 0:
+            self.samples = 0
+        rows = latest.pressure.tolist()
+        significant_pressure_rows(rows, self.spt, self.maxima)
+        self._stop(latest, reason, -1)
+        return True
+
+    def _finish(self) -> None:
+        s = self.stop_sample
+        assert s is not None
+        over = np.maximum(np.asarray(self.stop_spt) - np.asarray(self.thr), 0.0)
+        self.result = CloseResult(
+            reason=self.reason, finger=self.finger, stamp=float(s.stamp), seq=int(s.seq),
+            pressure=np.array(s.pressure, dtype=np.float32),
+            spt=np.asarray(self.stop_spt, dtype=np.float64),
+            flex=np.array(s.flex, dtype=np.float32),
+            overshoot=over.astype(np.float64),
+            peak_after_stop=np.asarray(self.peak, dtype=np.float64),
+            samples=self.samples,
+        )
+        self.phase = DONE
+        self.done.set()
+
+    def fail(self, err: BaseException) -> None:
+        if self.phase != DONE:
+            self.error = err
+            self.phase = DONE
+            self.done.set()
+
+    @property
+    def stopped(self) -> bool:
+        return self.phase in (SETTLING, DONE)
+
+
+class Bridge:
+    """The hand's edge controller. ``run()`` is the 40 Hz loop; ``close_until`` / ``command`` /
+    ``stop`` are called by the node's queryables (or directly, in tests and on the Pi)."""
+
+    def __init__(self, hand: Hand, clock: Clock, config: BridgeConfig | None = None,
+                 on_sample: Callable[[TactileSample], None] | None = None,
+                 on_result: Callable[[CloseResult], None] | None = None) -> None:
+        self.hand = hand
+        self.clock = clock
+        self.cfg = config or BridgeConfig()
+        self.on_sample = on_sample
+        self.on_result = on_result
+        self.latest: TactileSample | None = None
+        self.last_sample_time = clock.now()
+        self._run: CloseRun | None = None
+        # every hand command goes through this lock so an outside stop can never be overtaken
+        # by a velocity command the loop decided on just before
+        self._lock = asyncio.Lock()
+        self._log = log.get("drivers.reflex.bridge")
+
+    @property
+    def closing(self) -> bool:
+        return self._run is not None and not self._run.stopped
+
+    async def run(self) -> None:
+        """Read samples forever; decide and act on each before publishing it."""
+        while True:
+            try:
+                s = await self.hand.read()
+            except asyncio.CancelledError:
+                raise
+            except Exception as err:
+                self._log.error("hand_read_failed", error=str(err))
+                run = self._run
+                if run is not None and not run.stopped:
+                    await self._safe_stop()
+                    run.fail(DeviceError(f"hand stopped sending samples during a close: {err}",
+                                         device="hand"))
+                await self.clock.sleep(self.hand.period)
+                continue
+            self.last_sample_time = self.clock.now()
+            self.latest = s
+            run = self._run
+            if run is not None:
+                action = run.step(s)
+                s.closing = not run.stopped
+                if action != NONE:
+                    await self._act(action, run)
+                if run.phase == DONE:
+                    self._end(run)
+            if self.on_sample is not None:
+                try:
+                    self.on_sample(s)
+                except Exception as err:  # publishing must never stop the loop
+                    self._log.warning("publish_failed", error=str(err))
+
+    async def _act(self, action: int, run: CloseRun) -> None:
+        try:
+            async with self._lock:
+                if action == STOP:
+                    await self.hand.stop()
+                elif run.stopped:
+                    return  # an outside stop came first: never restart motion
+                elif action == SET_VELOCITY:
+                    await self.hand.set_velocity(run.velocity)
+                elif action == SET_POSITION:
+                    await self.hand.set_position(run.target_flex, run.target_pre)
+        except Exception as err:
+            self._log.error("hand_command_failed", action=action, error=str(err))
+            if action != STOP:
+                await self._safe_stop()
+            run.fail(DeviceError(f"hand command failed during a close: {err}", device="hand"))
+
+    async def _safe_stop(self) -> None:
+        try:
+            async with self._lock:
+                await self.hand.stop()
+        except Exception as err:
+            self._log.error("hand_stop_failed", error=str(err))
+
+    def _end(self, run: CloseRun) -> None:
+        if self._run is run:
+            self._run = None
+        if run.result is not None and self.on_result is not None:
+            try:
+                self.on_result(run.result)
+            except Exception as err:
+                self._log.warning("publish_failed", error=str(err))
+
+    async def close_until(self, cmd: CloseCommand) -> CloseResult:
+        """Close until threshold; returns once the fingers have come to rest."""
+        if self._run is not None:
+            raise CommandRefused("the hand is already closing; stop it first", state="closing",
+                                 verb="close")
+        run = CloseRun(cmd, self.cfg, self.latest)
+        self._run = run
+        self.last_sample_time = self.clock.now()
+        watchdog = asyncio.ensure_future(self._watch_stall(run))
+        try:
+            await run.done.wait()
+        except asyncio.CancelledError:
+            # the caller went away: never leave fingers closing unsupervised
+            if run.abort("stopped", self.latest):
+                await self._safe_stop()
+            raise
+        finally:
+            watchdog.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await watchdog
+            if self._run is run and run.phase == DONE:
+                self._run = None
+        if run.error is not None:
+            raise run.error
+        assert run.result is not None
+        self._log.info("close_done", reason=run.result.reason, finger=run.result.finger,
+                       seq=run.result.seq, spt=[round(v, 2) for v in run.result.spt.tolist()])
+        return run.result
+
+    async def _watch_stall(self, run: CloseRun) -> None:
+        period = min(self.cfg.stall_timeout / 2, self.hand.period)
+        while run.phase != DONE:
+            await self.clock.sleep(period)
+            if run.phase == DONE:
+                return
+            quiet = self.clock.now() - self.last_sample_time
+            if quiet >= self.cfg.stall_timeout:
+                self._log.error("tactile_stalled", quiet=quiet)
+                await self._safe_stop()
+                run.fail(DeviceError(
+                    f"no tactile sample for {quiet:.3f} s during a close: the hand was stopped; "
+                    "check the hand's connection", device="hand", reason="stalled"))
+                if self._run is run:
+                    self._run = None
+                return
+
+    async def stop(self) -> bool:
+        """Stop now. An active close ends with reason 'stopped'. True if a close was ended."""
+        run = self._run
+        ended = run is not None and run.abort("stopped", self.latest)
+        await self._safe_stop_raising()
+        return ended
+
+    async def _safe_stop_raising(self) -> None:
+        async with self._lock:
+            await self.hand.stop()
+
+    async def command(self, cmd: HandCommand) -> Ack:
+        if cmd.verb == "stop":
+            await self.stop()
+        elif cmd.verb == "open":
+            await self.stop()  # ends a close in progress before the fingers open
+            pre = self.latest.preshape if self.latest is not None else 0.0
+            async with self._lock:
+                await self.hand.set_position((0.0, 0.0, 0.0), float(pre))
+        else:  # preshape
+            if self.closing:
+                raise CommandRefused("cannot change the preshape while the hand is closing; "
+                                     "stop or open it first", state="closing", verb="preshape")
+            flex = ((0.0, 0.0, 0.0) if self.latest is None
+                    else tuple(float(f) for f in self.latest.flex))
+            async with self._lock:
+                await self.hand.set_position(flex, float(cmd.preshape))  # type: ignore[arg-type]
+        return Ack(cmd.verb, float(self.clock.now()))

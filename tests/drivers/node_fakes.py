@@ -1,0 +1,259 @@
+"""Fake device backends for the node, bridge and liveliness tests (our own code → fakes).
+
+- ScriptedHand: samples come from a list the test controls (sample-exact bridge tests);
+- PhysHand: fingers integrate the commanded velocities, pressure rises with flex past contact
+  (overshoot and pre-curl tests; node tests with a real clock);
+- FakeArm / FakeCamera: enough behaviour to exercise the nodes over zenoh.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import inspect
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from cellctl.clock import Clock
+from cellctl.errors import DeviceError, ProtectiveStop
+from drivers.base import Arm, Camera, Hand
+from drivers.messages import ArmState, DepthFrame, MoveCommand, TactileSample
+
+# relative weights of the 9 sensors of a finger pressed by an object (5 proximal, 4 distal)
+PATTERN = np.array([0.35, 0.6, 0.9, 1.0, 0.8, 0.3, 0.5, 0.7, 0.4], np.float32)
+
+
+class ScriptedHand(Hand):
+    """Returns ``pressures[i]`` as sample ``i`` (stamp ``i * period``); blocks after the end."""
+
+    def __init__(self, pressures: list[np.ndarray], flex: list[np.ndarray] | None = None,
+                 hooks: dict[int, Callable[[], Any]] | None = None,
+                 contact: list[np.ndarray] | None = None) -> None:
+        self.pressures = pressures
+        self.flex = flex
+        self.contact = contact
+        self.hooks = hooks or {}
+        self.i = 0
+        self.preshape = 0.0
+        self.events: list[tuple[Any, ...]] = []
+
+    async def read(self) -> TactileSample:
+        await asyncio.sleep(0)
+        if self.i >= len(self.pressures):
+            await asyncio.Event().wait()  # the stream ends: block like a silent device
+        i = self.i
+        hook = self.hooks.get(i)
+        if hook is not None:
+            r = hook()
+            if inspect.isawaitable(r):
+                await r
+        self.i += 1
+        self.events.append(("read", i))
+        flex = self.flex[i] if self.flex is not None else np.zeros(3, np.float32)
+        contact = (self.contact[i] if self.contact is not None
+                   else np.zeros((3, 9), bool))
+        return TactileSample(stamp=i * self.period, seq=i,
+                             pressure=np.asarray(self.pressures[i], np.float32),
+                             contact=contact, flex=np.asarray(flex, np.float32),
+                             preshape=self.preshape)
+
+    async def set_velocity(self, flex_velocity: tuple[float, float, float]) -> None:
+        self.events.append(("velocity", tuple(float(v) for v in flex_velocity)))
+
+    async def set_position(self, flex: tuple[float, float, float], preshape: float) -> None:
+        self.events.append(("position", tuple(float(f) for f in flex), float(preshape)))
+
+    async def stop(self) -> None:
+        self.events.append(("stop",))
+
+    def stop_after(self) -> int | None:
+        """Index of the sample read last before the first stop command (None: never stopped)."""
+        last = None
+        for ev in self.events:
+            if ev[0] == "read":
+                last = ev[1]
+            elif ev[0] == "stop":
+                return last
+        return None
+
+
+class PhysHand(Hand):
+    """Fingers that move: flex integrates the commanded velocity each period, a position command
+    moves at ``pos_speed``; pressure of finger k = stiffness_k · (flex_k − contact_k)⁺ · PATTERN
+    + offset. A stop takes effect ``lag`` of a period late (the finger keeps moving meanwhile).
+
+    With ``clock`` the samples are paced by ``clock.sleep(period)``; without, they come as fast as
+    the loop asks (stamps still advance by one period per sample)."""
+
+    def __init__(self, contact_at: tuple[float, float, float] = (0.5, 0.6, 0.55),
+                 stiffness: tuple[float, float, float] = (120.0, 120.0, 120.0),
+                 offset: float = 0.0, lag: float = 0.3, clock: Clock | None = None,
+                 pos_speed: float = 2.0) -> None:
+        self.contact_at = np.array(contact_at)
+        self.stiffness = np.array(stiffness)
+        self.offset = offset
+        self.lag = lag
+        self.clock = clock
+        self.pos_speed = pos_speed
+        self.flex = np.zeros(3)
+        self.preshape = 0.0
+        self.vel = np.zeros(3)
+        self.target: np.ndarray | None = None
+        self.target_pre = 0.0
+        self.pending_stop = False
+        self.seq = 0
+        self.events: list[tuple[Any, ...]] = []
+        self.history: list[TactileSample] = []
+        self.started = False
+        self.closed = False
+
+    async def start(self) -> None:
+        self.started = True
+
+    async def close(self) -> None:
+        self.closed = True
+
+    def _advance(self, dt: float) -> None:
+        if self.target is not None:
+            step = self.pos_speed * dt
+            self.flex += np.clip(self.target - self.flex, -step, step)
+            self.preshape += float(np.clip(self.target_pre - self.preshape, -step, step))
+        else:
+            self.flex += self.vel * dt
+        self.flex = np.clip(self.flex, 0.0, 3.0)
+
+    async def read(self) -> TactileSample:
+        if self.clock is not None:
+            await self.clock.sleep(self.period)
+        else:
+            await asyncio.sleep(0)
+        if self.pending_stop:
+            self._advance(self.lag * self.period)
+            self.vel[:] = 0.0
+            self.target = None
+            self.pending_stop = False
+            self._advance((1 - self.lag) * self.period)
+        else:
+            self._advance(self.period)
+        depth = np.maximum(self.flex - self.contact_at, 0.0)
+        pressure = (self.stiffness * depth)[:, None] * PATTERN[None, :] + self.offset
+        pressure = np.minimum(pressure, 127.0).astype(np.float32)
+        stamp = self.clock.now() if self.clock is not None else self.seq * self.period
+        s = TactileSample(stamp=float(stamp), seq=self.seq, pressure=pressure,
+                          contact=pressure > 3.0 + self.offset,
+                          flex=self.flex.astype(np.float32), preshape=self.preshape)
+        self.events.append(("read", self.seq))
+        self.history.append(s)
+        self.seq += 1
+        return s
+
+    async def set_velocity(self, flex_velocity: tuple[float, float, float]) -> None:
+        self.events.append(("velocity", tuple(float(v) for v in flex_velocity)))
+        self.target = None
+        self.vel = np.array(flex_velocity, dtype=float)
+
+    async def set_position(self, flex: tuple[float, float, float], preshape: float) -> None:
+        self.events.append(("position", tuple(float(f) for f in flex), float(preshape)))
+        self.target = np.array(flex, dtype=float)
+        self.target_pre = float(preshape)
+
+    async def stop(self) -> None:
+        self.events.append(("stop",))
+        self.pending_stop = True
+
+
+def _pose_equal(a: np.ndarray, b: np.ndarray) -> bool:
+    return bool(np.allclose(a, b, atol=1e-6))
+
+
+class FakeArm(Arm):
+    """Moves in a straight line at the commanded speed (mm/s) on ``clock``; z < 0 → protective
+    stop. ``stop`` makes a pending move raise DeviceError(reason='stopped')."""
+
+    def __init__(self, clock: Clock, tick: float = 0.01) -> None:
+        self.clock = clock
+        self.tick = tick
+        self.position = np.array([350.0, 100.0, 450.0])
+        self.rotation = np.diag([1.0, -1.0, -1.0])
+        self.moving = False
+        self.fault = ""
+        self._stop = asyncio.Event()
+        self.moves: list[MoveCommand] = []
+        self.started = False
+        self.closed = False
+
+    async def start(self) -> None:
+        self.started = True
+
+    async def close(self) -> None:
+        self.closed = True
+
+    async def move(self, cmd: MoveCommand) -> ArmState:
+        if self.fault:
+            raise ProtectiveStop(f"arm is in protective stop ({self.fault}); reset it",
+                                 device="arm")
+        if cmd.position[2] < 0:
+            self.fault = "protective_stop: table collision"
+            raise ProtectiveStop("move below the table (z < 0): protective stop", device="arm")
+        self.moves.append(cmd)
+        self._stop.clear()
+        self.moving = True
+        start = self.position.copy()
+        dist = float(np.linalg.norm(cmd.position - start))
+        duration = dist / cmd.speed
+        t0 = self.clock.now()
+        try:
+            while True:
+                if self._stop.is_set():
+                    raise DeviceError("move stopped by an abort", device="arm",
+                                      reason="stopped")
+                frac = 1.0 if duration <= 0 else min(1.0, (self.clock.now() - t0) / duration)
+                self.position = start + frac * (cmd.position - start)
+                if frac >= 1.0:
+                    break
+                await self.clock.sleep(self.tick)
+            self.rotation = np.array(cmd.rotation, dtype=float)
+        finally:
+            self.moving = False
+        return self.state()
+
+    async def stop(self) -> None:
+        self._stop.set()
+
+    async def reset(self) -> None:
+        self.fault = ""
+
+    def state(self) -> ArmState:
+        return ArmState(stamp=float(self.clock.now()), position=self.position.copy(),
+                        rotation=self.rotation.copy(), moving=self.moving, fault=self.fault)
+
+
+class FakeCamera(Camera):
+    def __init__(self, clock: Clock) -> None:
+        self.clock = clock
+        self.seq = 0
+        self.captures = 0
+        self.started = False
+        self.closed = False
+
+    async def start(self) -> None:
+        self.started = True
+
+    async def close(self) -> None:
+        self.closed = True
+
+    async def capture(self, color: bool = True) -> DepthFrame:
+        self.seq += 1
+        self.captures += 1
+        depth = np.full((424, 512), 1100, np.uint16)
+        depth[200:220, 250:270] = 1000  # a box on the table
+        jpeg = np.arange(16, dtype=np.uint8) if color else np.zeros(0, np.uint8)
+        return DepthFrame(stamp=float(self.clock.now()), seq=self.seq, depth=depth,
+                          color_jpeg=jpeg, color_width=4 if color else 0,
+                          color_height=4 if color else 0)
+
+    async def reference(self) -> DepthFrame:
+        # deliberately not flagged: the node must flag reference frames itself
+        return DepthFrame(stamp=float(self.clock.now()), seq=0,
+                          depth=np.full((424, 512), 1100, np.uint16))

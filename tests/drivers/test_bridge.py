@@ -1,0 +1,309 @@
+"""Close-until-threshold at the edge, sample-exactly, over scripted and physical fake hands."""
+
+from __future__ import annotations
+
+import asyncio
+from typing import Any
+
+import numpy as np
+import pytest
+
+from cellctl.clock import FakeClock
+from cellctl.errors import CommandRefused, ConfigError, DeviceError
+from drivers.messages import CloseCommand, CloseResult, HandCommand, TactileSample
+from drivers.reflex.bridge import Bridge, BridgeConfig, significant_pressure_rows
+from drivers.reflex.tactile import significant_pressure
+from tests.drivers.node_fakes import PATTERN, PhysHand, ScriptedHand
+
+N = 60  # samples per script (1.5 s at 40 Hz)
+
+
+def cmd(thr: tuple[float, float, float] = (20.0, 20.0, 20.0), ceiling: float = 80.0,
+        **kw: Any) -> CloseCommand:
+    return CloseCommand(thresholds=np.array(thr, dtype=np.float64), ceiling=ceiling, **kw)
+
+
+def ramps(rates: tuple[float, float, float], starts: tuple[int, int, int] = (5, 5, 5),
+          n: int = N, offset: float = 0.0, noise: float = 0.0, seed: int = 0
+          ) -> list[np.ndarray]:
+    """Finger k presses from sample starts[k] on, its peak sensor rising rates[k] per sample."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        p = np.zeros((3, 9), np.float32) + offset
+        for k in range(3):
+            p[k] += max(0, i - starts[k]) * rates[k] * PATTERN
+        if noise:
+            p += rng.uniform(-noise, noise, (3, 9)).astype(np.float32)
+        out.append(np.minimum(p, 127.0).astype(np.float32))
+    return out
+
+
+def oracle_threshold(pressures: list[np.ndarray], thr: tuple[float, float, float]
+                     ) -> tuple[int, int]:
+    """First sample where the shared numpy significant_pressure reaches a threshold, and the
+    finger furthest past its threshold in it (independent of the bridge's own arithmetic)."""
+    t = np.asarray(thr)
+    for i, p in enumerate(pressures):
+        ratio = significant_pressure(p) / t
+        if np.any(ratio >= 1.0):
+            return i, int(np.argmax(ratio))
+    return -1, -1
+
+
+async def run_close(hand: Any, command: CloseCommand, cfg: BridgeConfig | None = None,
+                    hooks_bridge: list[Bridge] | None = None) -> tuple[CloseResult, Bridge,
+                                                                       list[Any]]:
+    clock = FakeClock()
+    published: list[Any] = []
+    bridge = Bridge(hand, clock, cfg, on_sample=published.append, on_result=published.append)
+    if hooks_bridge is not None:
+        hooks_bridge.append(bridge)
+    close = asyncio.create_task(bridge.close_until(command))
+    await asyncio.sleep(0)
+    loop = asyncio.create_task(bridge.run())
+    try:
+        result = await asyncio.wait_for(close, 5)
+    finally:
+        loop.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await loop
+    return result, bridge, published
+
+
+def _with(pressures: list[np.ndarray], i: int, finger: int, sensor: int, value: float,
+          hold: bool = True) -> list[np.ndarray]:
+    out = [p.copy() for p in pressures]
+    for j in range(i, len(out) if hold else i + 1):
+        out[j][finger, sensor] = value
+    return out
+
+
+# ------------------------------------------------------------ the table: scenario → outcome
+
+QUIET = ramps((0.0, 0.0, 0.0))
+SLOW = ramps((1.5, 1.5, 1.5), starts=(5, 5, 5))
+THR = (20.0, 20.0, 20.0)
+
+
+def _scen() -> list[Any]:
+    cases: list[Any] = []
+    # each finger reaching its threshold first (the others slower)
+    for f in range(3):
+        rates = [1.0, 1.0, 1.0]
+        rates[f] = 2.5
+        p = ramps(tuple(rates))  # type: ignore[arg-type]
+        i, k = oracle_threshold(p, THR)
+        assert k == f
+        cases.append(pytest.param(p, THR, 80.0, "threshold", f, i, id=f"finger{f}-first"))
+    # per-finger thresholds: finger 2 has the lowest threshold and wins though all press alike
+    thr2 = (30.0, 30.0, 12.0)
+    i, _ = oracle_threshold(SLOW, thr2)
+    cases.append(pytest.param(SLOW, thr2, 80.0, "threshold", 2, i, id="own-threshold"))
+    # noise below threshold never stops early; the stop comes with the real press
+    noisy = ramps((0.0, 2.0, 0.0), starts=(5, 20, 5), noise=4.0, seed=3)
+    i, k = oracle_threshold(noisy, THR)
+    assert i > 20
+    cases.append(pytest.param(noisy, THR, 80.0, "threshold", k, i, id="noise-below"))
+    # a sensor jumping past the ceiling in one sample: that very sample stops, reason ceiling
+    jump = _with(QUIET, 9, 2, 4, 95.0)
+    cases.append(pytest.param(jump, (90.0, 90.0, 90.0), 92.0, "ceiling", 2, 9, id="jump"))
+    # a saturated sensor (127) from the first sample: stop before moving, reason ceiling
+    sat = _with(QUIET, 0, 0, 3, 127.0)
+    cases.append(pytest.param(sat, (100.0, 100.0, 100.0), 126.0, "ceiling", 0, 0,
+                              id="saturated-at-start"))
+    # ceiling above saturation: a sensor reaching 127 can no longer be trusted → ceiling
+    saturating = _with(QUIET, 14, 1, 2, 127.0)
+    cases.append(pytest.param(saturating, (126.0, 126.0, 126.0), 200.0, "ceiling", 1, 14,
+                              id="saturating-above-ceiling"))
+    # a stuck sensor below its threshold does not stop the close; finger 1's press does
+    stuck = _with(ramps((0.0, 2.0, 0.0), starts=(5, 8, 5)), 0, 0, 3, 12.0)
+    i, k = oracle_threshold(stuck, THR)
+    assert k == 1
+    cases.append(pytest.param(stuck, THR, 80.0, "threshold", 1, i, id="stuck-below"))
+    # a sensor stuck above threshold stops at the first sample (safe: the grasp then fails)
+    stuck_hi = _with(QUIET, 0, 1, 0, 40.0)
+    cases.append(pytest.param(stuck_hi, THR, 80.0, "threshold", 1, 0, id="stuck-above"))
+    # negative offsets: a finger reading -6 everywhere has no significant pressure; its press
+    # counts from the offset
+    neg = ramps((0.0, 2.5, 0.0), starts=(5, 10, 5), offset=-6.0)
+    i, k = oracle_threshold(neg, THR)
+    assert k == 1 and i > 10
+    cases.append(pytest.param(neg, THR, 80.0, "threshold", 1, i, id="negative-offset"))
+    # a fast rise toward a threshold close to the ceiling: stop predictively one sample ahead
+    fast = ramps((9.0, 0.0, 0.0), starts=(2, 2, 2))
+    mx = [float(p.max()) for p in fast]
+    pred = next(i for i in range(1, N) if mx[i] + (mx[i] - mx[i - 1]) >= 75.0)
+    assert max(mx[: pred + 1]) < 75.0
+    cases.append(pytest.param(fast, (70.0, 70.0, 70.0), 75.0, "ceiling", 0, pred,
+                              id="predictive-ceiling"))
+    # nothing ever touches: timeout at the first sample 1 s after the start
+    cases.append(pytest.param(QUIET, THR, 80.0, "timeout", -1, 40, id="timeout"))
+    return cases
+
+
+@pytest.mark.parametrize(("pressures", "thr", "ceiling", "reason", "finger", "index"), _scen())
+async def test_stop_is_issued_in_the_sample_that_decides(
+        pressures: list[np.ndarray], thr: tuple[float, float, float], ceiling: float,
+        reason: str, finger: int, index: int) -> None:
+    hand = ScriptedHand(pressures)
+    result, _, published = await run_close(hand, cmd(thr, ceiling, timeout=1.0))
+    assert (result.reason, result.finger, result.seq) == (reason, finger, index)
+    # the stop command went to the backend right after that sample, not one later
+    assert hand.stop_after() == index
+    # the reported values are the stopping sample's
+    np.testing.assert_array_equal(result.pressure, pressures[index])
+    np.testing.assert_allclose(result.spt, significant_pressure(pressures[index]))
+    assert result.stamp == pytest.approx(index * hand.period)
+    assert result.samples == index + 1
+    # the result went out on the close_result callback, and the stopping sample was published
+    # only after the stop had been commanded
+    results = [m for m in published if isinstance(m, CloseResult)]
+    assert results == [result]
+    assert np.all(result.overshoot >= 0)
+
+
+async def test_stop_requested_mid_close_reports_the_last_sample() -> None:
+    holder: list[Bridge] = []
+
+    async def stop_now() -> None:
+        assert await holder[0].stop()
+
+    hand = ScriptedHand(SLOW, hooks={12: stop_now})
+    result, _, _ = await run_close(hand, cmd(THR), hooks_bridge=holder)
+    assert (result.reason, result.finger, result.seq) == ("stopped", -1, 11)
+    assert hand.stop_after() == 11
+    # no motion command after the stop
+    after = hand.events[[e[0] for e in hand.events].index("stop"):]
+    assert not [e for e in after if e[0] in ("velocity", "position")]
+
+
+async def test_contact_switches_that_finger_to_the_final_speed_in_that_sample() -> None:
+    p = ramps((1.0, 0.0, 0.0), starts=(10, 50, 50))
+    first_contact = next(i for i, s in enumerate(p) if s[0].max() >= 5.0)
+    hand = ScriptedHand(p)
+    await run_close(hand, cmd((100.0, 100.0, 100.0), 120.0, speed=1.0, final_speed=0.2,
+                              timeout=1.3))
+    vel = [(i, e) for i, e in enumerate(hand.events) if e[0] == "velocity"]
+    assert vel[0][1] == ("velocity", (1.0, 1.0, 1.0))
+    assert vel[1][1] == ("velocity", (0.2, 1.0, 1.0))
+    # the slow-down was issued right after the first sample with contact on finger 0
+    reads_before = [e for e in hand.events[: vel[1][0]] if e[0] == "read"]
+    assert reads_before[-1][1] == first_contact
+
+
+async def test_contact_flag_from_the_backend_also_slows_the_finger() -> None:
+    contact = [np.zeros((3, 9), bool) for _ in range(N)]
+    for c in contact[7:]:
+        c[2, 4] = True
+    hand = ScriptedHand(QUIET, contact=contact)
+    await run_close(hand, cmd(THR, speed=1.0, final_speed=0.25, timeout=0.5))
+    assert ("velocity", (1.0, 1.0, 0.25)) in hand.events
+
+
+async def test_precurl_then_close() -> None:
+    hand = PhysHand(contact_at=(0.9, 0.9, 0.9))
+    result, _, _ = await run_close(hand, cmd(THR, flex_start=0.6, preshape=0.4, speed=1.0,
+                                             final_speed=0.3))
+    kinds = [e[0] for e in hand.events if e[0] != "read"]
+    assert kinds[:2] == ["position", "velocity"]
+    assert hand.events[1] == ("position", (0.6, 0.6, 0.6), 0.4)
+    # closing starts only once the pre-curl is reached
+    i_vel = next(i for i, e in enumerate(hand.events) if e[0] == "velocity")
+    last_read = [e for e in hand.events[:i_vel] if e[0] == "read"][-1][1]
+    s = hand.history[last_read]
+    assert np.all(np.abs(s.flex - 0.6) <= 0.05 + 1e-6) and abs(s.preshape - 0.4) <= 0.05 + 1e-6
+    assert result.reason == "threshold"
+
+
+@pytest.mark.parametrize("final_speed", [0.1, 0.3, 1.0])
+async def test_overshoot_is_bounded_by_the_final_speed(final_speed: float) -> None:
+    hand = PhysHand(stiffness=(150.0, 150.0, 150.0), lag=0.5)
+    result, _, _ = await run_close(hand, cmd((30.0, 200.0, 200.0), 250.0, speed=1.5,
+                                             final_speed=final_speed))
+    assert result.reason == "threshold" and result.finger == 0
+    # between samples and during the stop latency a finger moves at most
+    # final_speed · period · (1 + lag) rad; that is the bound on the rise of its spt
+    top = float(PATTERN.max())
+    bound = 150.0 * final_speed * hand.period * (1 + hand.lag) * top
+    over_after = result.peak_after_stop[0] - 30.0
+    assert 0 <= result.overshoot[0] <= over_after + 1e-9
+    assert over_after <= bound + 1e-6
+    # and the fingers really came to rest: the last samples show no more rise
+    tail = [significant_pressure(s.pressure)[0] for s in hand.history[-2:]]
+    assert tail[0] == pytest.approx(tail[1])
+
+
+async def test_ceiling_is_never_passed_even_when_the_model_asks_too_much() -> None:
+    # thresholds just under the ceiling, a stiff object, the fast speed all the way
+    hand = PhysHand(stiffness=(300.0, 300.0, 300.0), lag=0.3)
+    result, _, _ = await run_close(hand, cmd((79.0, 79.0, 79.0), 80.0, speed=1.0,
+                                             final_speed=1.0))
+    assert result.reason in ("ceiling", "threshold")
+    assert max(float(s.pressure.max()) for s in hand.history) < 80.0
+
+
+async def test_stalled_stream_stops_the_hand_and_fails_the_close() -> None:
+    clock = FakeClock()
+    hand = ScriptedHand(SLOW[:6])  # then silence
+    bridge = Bridge(hand, clock, BridgeConfig(stall_timeout=0.2))
+    close = asyncio.create_task(bridge.close_until(cmd(THR)))
+    await asyncio.sleep(0)
+    loop = asyncio.create_task(bridge.run())
+    for _ in range(10):
+        await asyncio.sleep(0)
+    await clock.advance(0.3)
+    with pytest.raises(DeviceError, match="no tactile sample"):
+        await asyncio.wait_for(close, 2)
+    assert ("stop",) in hand.events
+    assert not bridge.closing
+    loop.cancel()
+
+
+async def test_second_close_while_closing_is_refused_and_open_ends_it() -> None:
+    clock = FakeClock()
+    hand = ScriptedHand(QUIET[:3])
+    bridge = Bridge(hand, clock)
+    loop = asyncio.create_task(bridge.run())
+    for _ in range(10):
+        await asyncio.sleep(0)
+    first = asyncio.create_task(bridge.close_until(cmd(THR)))
+    await asyncio.sleep(0)
+    with pytest.raises(CommandRefused):
+        await bridge.close_until(cmd(THR))
+    with pytest.raises(CommandRefused):
+        await bridge.command(HandCommand("preshape", preshape=0.5))
+    ack = await bridge.command(HandCommand("open"))
+    assert ack.what == "open"
+    # the stop came before the opening, and the close ended as "stopped" (no samples came
+    # after, so it needs the settle samples: the stall watchdog would end it; cancel instead)
+    assert hand.events[-2:] == [("stop",), ("position", (0.0, 0.0, 0.0), 0.0)]
+    first.cancel()
+    loop.cancel()
+
+
+def test_python_significant_pressure_equals_the_shared_definition() -> None:
+    rng = np.random.default_rng(7)
+    cases = [rng.normal(0, 4, (3, 9)) + rng.uniform(0, 127, (3, 9)) * rng.integers(0, 2, (3, 1))
+             for _ in range(500)]
+    cases += [np.full((3, 9), -3.0), np.zeros((3, 9)), np.full((3, 9), 127.0)]
+    out, mx = [0.0] * 3, [0.0] * 3
+    for c in cases:
+        p = c.astype(np.float32)
+        significant_pressure_rows(p.tolist(), out, mx)
+        np.testing.assert_array_equal(np.asarray(out), significant_pressure(p))
+
+
+@pytest.mark.parametrize(("field", "value"), [("stall_timeout", 0.0), ("settle_samples", -1),
+                                              ("contact_level", "x"), ("saturation", -1.0)])
+def test_bridge_config_names_the_bad_field(field: str, value: Any) -> None:
+    with pytest.raises(ConfigError, match=field):
+        BridgeConfig(**{field: value})
+
+
+async def test_samples_carry_the_closing_flag() -> None:
+    hand = ScriptedHand(SLOW)
+    result, _, published = await run_close(hand, cmd(THR))
+    samples = [m for m in published if isinstance(m, TactileSample)]
+    flags = [s.closing for s in samples]
+    assert all(flags[: result.seq]) and not any(flags[result.seq:])
