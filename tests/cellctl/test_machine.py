@@ -1,0 +1,126 @@
+"""The state machine alone: which events each state accepts, and where they lead."""
+
+from __future__ import annotations
+
+import pytest
+
+from cellctl.machine import CellMachine, TransitionNotAllowed
+
+# path of events from idle to the state under test
+PATH = {
+    "idle": [],
+    "capture": ["start"],
+    "predict": ["start", "captured"],
+    "approach": ["start", "captured", "predicted"],
+    "close_until_threshold": ["start", "captured", "predicted", "approached"],
+    "lift": ["start", "captured", "predicted", "approached", "closed"],
+    "place": ["start", "captured", "predicted", "approached", "closed", "lifted"],
+    "verify": ["start", "captured", "predicted", "approached", "closed", "lifted", "placed"],
+    "stopping": ["start", "empty"],
+    "fault": ["start", "fail"],
+    "aborted": ["abort"],
+}
+
+
+class Recorder:
+    def __init__(self) -> None:
+        self.seen: list[tuple[str, str, str]] = []
+
+    async def after_transition(self, event, source, target) -> None:  # type: ignore[no-untyped-def]
+        self.seen.append((str(event.id), source.id, target.id))
+
+
+async def machine_in(state: str, **kw: object) -> CellMachine:
+    m = CellMachine(listeners=[Recorder()], **kw)  # type: ignore[arg-type]
+    await m.activate_initial_state()
+    m.all_devices_present = True
+    for ev in PATH[state]:
+        await m.send(ev)
+    assert m.state_id == state
+    return m
+
+
+# (state, event, expected target or None = refused)
+TABLE = [
+    ("idle", "start", "capture"), ("idle", "stop", None), ("idle", "reset", None),
+    ("idle", "abort", "aborted"), ("idle", "captured", None), ("idle", "fail", None),
+    ("capture", "start", None), ("capture", "stop", "stopping"), ("capture", "abort", "aborted"),
+    ("capture", "captured", "predict"), ("capture", "fail", "fault"), ("capture", "reset", None),
+    ("capture", "empty", "stopping"),
+    ("predict", "stop", "stopping"), ("predict", "predicted", "approach"),
+    ("predict", "empty", "stopping"), ("predict", "approached", None),
+    ("approach", "stop", "approach"), ("approach", "approached", "close_until_threshold"),
+    ("approach", "abort", "aborted"), ("approach", "fail", "fault"), ("approach", "start", None),
+    ("close_until_threshold", "closed", "lift"), ("close_until_threshold", "missed", "verify"),
+    ("close_until_threshold", "stop", "close_until_threshold"),
+    ("lift", "lifted", "place"), ("lift", "stop", "lift"), ("lift", "closed", None),
+    ("place", "placed", "verify"), ("place", "stop", "place"),
+    ("verify", "verified", "capture"), ("verify", "stop", "verify"),
+    ("stopping", "stopped", "idle"), ("stopping", "stop", None), ("stopping", "start", None),
+    ("stopping", "abort", "aborted"), ("stopping", "fail", "fault"),
+    ("fault", "reset", "idle"), ("fault", "start", "capture"), ("fault", "stop", None),
+    ("fault", "abort", "aborted"), ("fault", "fail", None),
+    ("aborted", "reset", "idle"), ("aborted", "start", "capture"), ("aborted", "abort", None),
+    ("aborted", "stop", None),
+]
+
+
+@pytest.mark.parametrize(("state", "event", "target"), TABLE)
+async def test_transition_table(state: str, event: str, target: str | None) -> None:
+    m = await machine_in(state)
+    if target is None:
+        with pytest.raises(TransitionNotAllowed):
+            await m.send(event)
+        assert m.state_id == state
+    else:
+        await m.send(event)
+        assert m.state_id == target
+
+
+async def test_start_needs_devices() -> None:
+    m = await machine_in("idle")
+    m.all_devices_present = False
+    with pytest.raises(TransitionNotAllowed):
+        await m.send("start")
+    assert m.state_id == "idle"
+
+
+async def test_stop_late_in_cycle_marks_it_last() -> None:
+    m = await machine_in("lift")
+    await m.send("stop")
+    assert m.stop_is_requested and m.state_id == "lift"
+    for ev in ("lifted", "placed", "verified"):
+        await m.send(ev)
+    assert m.state_id == "stopping"
+    await m.send("stopped")
+    assert m.state_id == "idle" and not m.stop_is_requested
+
+
+@pytest.mark.parametrize(("cycles_left", "failures", "target"), [
+    (None, 0, "capture"), (2, 0, "capture"), (0, 0, "stopping"), (None, 3, "fault"),
+    (None, 2, "capture"),
+])
+async def test_verified_guards(cycles_left: int | None, failures: int, target: str) -> None:
+    m = await machine_in("verify", max_consecutive_failures=3)
+    m.cycles_left = cycles_left
+    m.consecutive_failures = failures
+    await m.send("verified")
+    assert m.state_id == target
+
+
+async def test_cycle_budget_counts_down_on_capture() -> None:
+    m = await machine_in("idle")
+    m.cycles_left = 2
+    await m.send("start")
+    assert m.cycles_left == 1
+
+
+async def test_uses_async_engine_and_reports_transitions() -> None:
+    rec = Recorder()
+    m = CellMachine(listeners=[rec])
+    await m.activate_initial_state()
+    m.all_devices_present = True
+    await m.send("start")
+    await m.send("abort")
+    assert rec.seen == [("start", "idle", "capture"), ("abort", "capture", "aborted")]
+    assert type(m._engine).__name__ == "AsyncEngine"
