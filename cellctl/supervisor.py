@@ -250,6 +250,7 @@ class Supervisor:
         self._log = cell_log.get("cellctl.supervisor", cell=self.keys.cell_id)
         self._opened = False
         self._ready_sent = False
+        self._phase_started: tuple[str, float] | None = None
         self._halting = False  # abort/fault in progress: the runner must not restart a phase
         self.bad_tactile = 0
 
@@ -497,6 +498,7 @@ class Supervisor:
         c = self.cycle
         if c is None or c.finished:
             return
+        self._close_phase_timer()
         c.finished = True
         c.outcome = c.outcome or outcome
         c.fault = c.fault or fault
@@ -518,14 +520,20 @@ class Supervisor:
             "close_until_threshold": self._close, "lift": self._lift, "place": self._place,
             "verify": self._verify, "stopping": self._stopping,
         }
-        t0 = self.clock.now()
+        self._phase_started = (state, self.clock.now())
         try:
             return await self._bounded(phases[state](), self.settings.supervisor.timeout(state),
                                        f"state {state}")
         finally:
-            if self.cycle is not None and not self.cycle.finished:
-                self.cycle.phases[state] = self.cycle.phases.get(state, 0.0) + (
-                    self.clock.now() - t0)
+            self._close_phase_timer()
+
+    def _close_phase_timer(self) -> None:
+        if self._phase_started is None:
+            return
+        state, t0 = self._phase_started
+        self._phase_started = None
+        if self.cycle is not None and not self.cycle.finished:
+            self.cycle.phases[state] = self.cycle.phases.get(state, 0.0) + (self.clock.now() - t0)
 
     async def _bounded(self, aw: Awaitable[T], seconds: float, what: str,
                        device: str = "cell") -> T:

@@ -1,0 +1,284 @@
+"""The supervisor against fake devices sharing one small world; timeouts on a FakeClock."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import AsyncIterator
+from typing import Any
+
+import pytest
+
+from cellctl.clock import FakeClock
+from cellctl.errors import CommandRefused, ProtectiveStop
+from cellctl.settings import Settings, SupervisorSettings
+from cellctl.supervisor import Supervisor
+from tests.cellctl.supervisor_fakes import Rig, device_error
+
+
+async def settle(sup: Supervisor, *states: str, timeout: float = 5.0) -> str:
+    return await sup.wait_state(*states, timeout=timeout)
+
+
+@pytest.fixture
+async def rig() -> Rig:
+    return Rig()
+
+
+@pytest.fixture
+async def sup(rig: Rig) -> AsyncIterator[Supervisor]:
+    clock = FakeClock()
+    s = Supervisor(rig.config, None, rig.policy, clock=clock, **rig.kwargs())
+    s.fake_clock = clock  # type: ignore[attr-defined]
+    async with s:
+        rig.presence.all()
+        for _ in range(20):
+            await asyncio.sleep(0)
+        yield s
+
+
+async def test_cycles_succeed_and_count(rig: Rig, sup: Supervisor) -> None:
+    events: list[dict[str, Any]] = []
+    sup.event_hooks.append(events.append)
+    await sup.start(cycles=3)
+    assert await sup.wait_resting(5) == "idle"
+    st = sup.status()
+    assert (st["cycle_count"], st["successes"], st["failures"]) == (3, 3, 0)
+    assert rig.world.placed == 3
+    cycles = [e for e in events if e["kind"] == "cycle"]
+    assert [c["outcome"] for c in cycles] == ["success"] * 3
+    assert set(cycles[0]["phases"]) >= {"capture", "predict", "approach",
+                                        "close_until_threshold", "lift", "place", "verify"}
+    # the close carried the predicted thresholds, the ceiling, preshape and finger flex
+    cmd = rig.hand.closes[0]
+    assert list(cmd.thresholds) == [25.0, 25.0, 30.0] and cmd.ceiling == 100.0
+    assert cmd.flex_start == pytest.approx(0.3) and cmd.preshape == pytest.approx(0.2)
+    # approach: pre-grasp 120 mm above p along -d1, then a linear move down to p
+    pre, down = rig.arm.moves[0], rig.arm.moves[1]
+    assert not pre.linear and down.linear
+    assert pre.position[2] - down.position[2] == pytest.approx(120.0)
+    assert rig.arm.stops == 0 and rig.hand.stops == 0
+
+
+async def test_missed_close_backs_off_and_counts_failure(rig: Rig, sup: Supervisor) -> None:
+    rig.hand.close_reason = "timeout"
+    await sup.start(cycles=1)
+    assert await sup.wait_resting(5) == "idle"
+    assert sup.failures == 1 and sup.successes == 0
+    assert rig.hand.opens >= 1 and rig.world.where == "pick"
+
+
+async def test_repeated_failures_fault(rig: Rig, sup: Supervisor) -> None:
+    rig.hand.close_reason = "timeout"
+    await sup.start()
+    assert await sup.wait_resting(5) == "fault"
+    assert sup.failures == 3 and sup.last_fault is not None
+    assert "3 failed cycles" in sup.last_fault["message"]
+
+
+async def test_empty_pick_area_idles(rig: Rig, sup: Supervisor) -> None:
+    rig.world.where = "place"
+    rig.world.placed = 1
+    rig.world.respawn = False
+    await sup.start(cycles=5)
+    assert await sup.wait_resting(5) == "idle"
+    assert sup.cycle is not None and sup.cycle.outcome == "empty"
+    assert rig.arm.moves[-1].position[2] == 450.0  # went home
+
+
+# (gate verb, call index that hangs, phase it hangs in); arm moves per cycle:
+# 0 pre-grasp, 1 down (approach), 2 lift, 3 above place, 4 down, 5 up, 6 home (place)
+TIMEOUTS = [
+    ("reference", 0, "capture"),
+    ("capture", 0, "capture"),
+    ("preshape", 0, "approach"),
+    ("move", 0, "approach"),
+    ("move", 1, "approach"),
+    ("close", 0, "close_until_threshold"),
+    ("move", 2, "lift"),
+    ("move", 4, "place"),
+    ("open", 0, "place"),
+    ("capture", 1, "verify"),
+    ("move", 7, "stopping"),
+]
+
+
+@pytest.mark.parametrize(("verb", "index", "phase"), TIMEOUTS)
+async def test_device_timeout_in_each_phase_faults_with_motion_stopped(
+        rig: Rig, sup: Supervisor, verb: str, index: int, phase: str) -> None:
+    rig.gate.hang[verb] = index
+    await sup.start(cycles=1)
+    await asyncio.wait_for(rig.gate.entered.wait(), 5)
+    assert sup.state == phase
+    await sup.fake_clock.advance(60.0)  # type: ignore[attr-defined]
+    assert await settle(sup, "fault") == "fault"
+    assert sup.last_fault is not None
+    assert sup.last_fault["error"] in ("DeviceTimeout", "PhaseTimeout")
+    assert sup.last_fault["state"] == phase
+    assert rig.arm.stops >= 1 and rig.hand.stops >= 1
+    # a fault while going home after the cycle does not undo the cycle's own outcome
+    assert sup.cycle is not None
+    assert sup.cycle.outcome == ("success" if phase == "stopping" else "fault")
+
+
+async def test_phase_timeout_bounds_a_slow_predict(rig: Rig, sup: Supervisor) -> None:
+    rig.policy.block_s = 0.3  # the policy thread is stuck longer than predict_timeout
+    await sup.start(cycles=1)
+    await settle(sup, "predict")
+    await asyncio.sleep(0.05)
+    await sup.fake_clock.advance(10.0)  # type: ignore[attr-defined]
+    assert await settle(sup, "fault") == "fault"
+    assert sup.last_fault is not None and sup.last_fault["error"] == "PhaseTimeout"
+    assert sup.last_fault["state"] == "predict"
+
+
+@pytest.mark.parametrize(("verb", "index", "err", "expected"), [
+    ("move", 1, ProtectiveStop("workspace limit z", device="arm"), "ProtectiveStop"),
+    ("capture", 0, device_error("camera"), "DeviceError"),
+    ("close", 0, device_error("hand"), "DeviceError"),
+])
+async def test_error_reply_faults(rig: Rig, sup: Supervisor, verb: str, index: int,
+                                  err: Exception, expected: str) -> None:
+    rig.gate.errors[verb] = (index, err)
+    await sup.start(cycles=1)
+    assert await sup.wait_resting(5) == "fault"
+    assert sup.last_fault is not None and sup.last_fault["error"] == expected
+    assert rig.arm.stops == 1 and rig.hand.stops == 1
+
+
+@pytest.mark.parametrize("device", ["arm", "hand", "camera"])
+async def test_device_gone_mid_cycle_faults(rig: Rig, sup: Supervisor, device: str) -> None:
+    rig.gate.hang["move"] = 1  # the arm is on its way down to the lettuce
+    await sup.start(cycles=1)
+    await asyncio.wait_for(rig.gate.entered.wait(), 5)
+    rig.presence.set(device, False)
+    assert await settle(sup, "fault") == "fault"
+    assert sup.last_fault is not None and sup.last_fault["device"] == device
+    assert rig.arm.stops >= 1 and rig.hand.stops >= 1
+    # the cell resumes only when told, and only once the device is back
+    with pytest.raises(CommandRefused, match=device):
+        await sup.start()
+    rig.presence.set(device, True)
+    await asyncio.sleep(0.01)
+    assert sup.alive[device]
+    rig.gate.hang.clear()
+    await sup.reset()
+    assert sup.state == "idle" and rig.arm.resets >= 1
+
+
+async def test_device_loss_while_idle_only_blocks_start(rig: Rig, sup: Supervisor) -> None:
+    rig.presence.set("camera", False)
+    await asyncio.sleep(0.01)
+    assert sup.state == "idle"
+    with pytest.raises(CommandRefused, match="camera"):
+        await sup.start()
+
+
+async def test_ood_state_logged_but_run_by_default(rig: Rig, sup: Supervisor) -> None:
+    rig.policy.score = -0.4
+    await sup.start(cycles=1)
+    assert await sup.wait_resting(5) == "idle"
+    assert sup.successes == 1
+    assert sup.cycle is not None and sup.cycle.score == pytest.approx(-0.4)
+
+
+async def test_ood_state_refused_when_configured() -> None:
+    rig = Rig(settings=Settings(supervisor=SupervisorSettings(refuse_out_of_distribution=True)))
+    rig.policy.score = -0.4
+    async with Supervisor(rig.config, None, rig.policy, clock=FakeClock(), **rig.kwargs()) as s:
+        rig.presence.all()
+        await asyncio.sleep(0.01)
+        await s.start(cycles=1)
+        assert await s.wait_resting(5) == "fault"
+        assert s.last_fault is not None
+        assert s.last_fault["error"] == "StateOutOfDistribution"
+        assert rig.arm.moves == []  # nothing moved toward the lettuce
+
+
+async def test_stop_finishes_the_cycle_then_idles(rig: Rig, sup: Supervisor) -> None:
+    rig.gate.hang["move"] = 2  # holding the lettuce, lifting
+    await sup.start()
+    await asyncio.wait_for(rig.gate.entered.wait(), 5)
+    assert await sup.stop() == "lift"
+    rig.gate.release.set()
+    assert await sup.wait_resting(5) == "idle"
+    assert sup.successes == 1 and sup.cycle_count == 1
+    assert rig.world.placed == 1  # the held lettuce was placed, not dropped
+    assert rig.arm.stops == 0
+
+
+async def test_stop_before_motion_goes_home_at_once(rig: Rig, sup: Supervisor) -> None:
+    rig.gate.hang["capture"] = 0
+    await sup.start()
+    await asyncio.wait_for(rig.gate.entered.wait(), 5)
+    assert await sup.stop() == "stopping"
+    assert await sup.wait_resting(5) == "idle"
+    assert rig.arm.moves[-1].position[2] == 450.0 and rig.arm.stops == 0
+
+
+async def test_abort_halts_motion_now(rig: Rig, sup: Supervisor) -> None:
+    rig.gate.hang["move"] = 1
+    await sup.start()
+    await asyncio.wait_for(rig.gate.entered.wait(), 5)
+    assert await sup.abort(sender="test") == "aborted"
+    assert rig.arm.stops == 1 and rig.hand.stops == 1
+    assert len(rig.arm.moves) == 1  # the hanging move never completed
+    with pytest.raises(CommandRefused):
+        await sup.abort()
+    with pytest.raises(CommandRefused):
+        await sup.stop()
+    rig.gate.hang.clear()
+    rig.gate.release.set()
+    await sup.start(cycles=1)  # from aborted: resets the arm and runs
+    assert await sup.wait_resting(5) == "idle"
+    assert rig.arm.resets == 1 and sup.successes == 1
+
+
+@pytest.mark.parametrize(("verb", "state"), [("stop", "idle"), ("reset", "idle")])
+async def test_refusals_are_clear(sup: Supervisor, verb: str, state: str) -> None:
+    with pytest.raises(CommandRefused) as info:
+        await getattr(sup, verb)()
+    assert info.value.state == state and verb in info.value.message
+
+
+async def test_start_while_running_refused(rig: Rig, sup: Supervisor) -> None:
+    rig.gate.hang["move"] = 0
+    await sup.start()
+    await asyncio.wait_for(rig.gate.entered.wait(), 5)
+    with pytest.raises(CommandRefused, match="already running"):
+        await sup.start()
+
+
+async def test_second_line_stops_a_hand_whose_edge_ignores_the_threshold(
+        rig: Rig, sup: Supervisor) -> None:
+    rig.hand.edge_ignores = True
+    await sup.start(cycles=1)
+    assert await sup.wait_resting(5) == "fault"
+    assert sup.second_line_stops == 1
+    assert rig.hand.stops >= 1
+    assert sup.last_fault is not None and sup.last_fault["error"] == "GraspError"
+    assert "did not stop" in sup.last_fault["message"]
+    assert sup.cycle is not None and "threshold" in sup.cycle.second_line
+
+
+async def test_second_line_quiet_when_the_edge_stops(rig: Rig, sup: Supervisor) -> None:
+    await sup.start(cycles=2)
+    assert await sup.wait_resting(5) == "idle"
+    assert sup.second_line_stops == 0 and rig.hand.stops == 0
+
+
+async def test_ceiling_trips_second_line() -> None:
+    from cellctl.supervisor import _Watch
+    from tests.cellctl.supervisor_fakes import Tactile
+
+    w = _Watch([30.0, 30.0, 30.0], ceiling=100.0, grace=8.0)
+    import numpy as np
+
+    p = np.zeros((3, 9), np.float32)
+    p[0, 0] = 101.0  # one sensor at the ceiling, its finger's spt still low
+    s = Tactile(0.0, 1, p, np.zeros(3), closing=True)
+    spt = np.array([20.0, 0.0, 0.0])
+    assert w.check(s, spt) == ""  # the edge gets the sample it crosses in
+    assert "ceiling" in w.check(s, spt)
+    w2 = _Watch([30.0, 30.0, 30.0], ceiling=100.0, grace=8.0)
+    s.closing = False  # the edge already stopped: settling pressure is not its fault
+    assert w2.check(s, spt) == "" and w2.check(s, spt) == ""
