@@ -1,9 +1,125 @@
-"""CLI verbs of this area (registered by cellctl.cli)."""
+"""CLI verbs of this area (registered by cellctl.cli): ``cellctl driver`` and ``cellctl sim``."""
 
 from __future__ import annotations
 
+import asyncio
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Annotated, Any
+
 import typer
+
+from cellctl import config as config_mod
+from cellctl.bus import BusConfig
+from cellctl.clock import WallClock
+from cellctl.errors import ConfigError
+from cellctl.keys import DEVICES, Keys, check_cell_id
+
+
+def load_config(path: Path | None, cell: str | None = None) -> config_mod.Config:
+    cfg = config_mod.load(path) if path is not None else config_mod.Config()
+    if cell is not None:
+        cfg.cell = config_mod.CellSection(cell_id=check_cell_id(cell),
+                                          data_dir=cfg.cell.data_dir)
+    return cfg
+
+
+def override_bus(bus: BusConfig, listen: list[str] | None, connect: list[str] | None
+                 ) -> BusConfig:
+    return BusConfig(mode=bus.mode, listen=list(listen) if listen else list(bus.listen),
+                     connect=list(connect) if connect else list(bus.connect),
+                     multicast_scouting=bus.multicast_scouting, user=bus.user,
+                     password=bus.password, zenoh_config=bus.zenoh_config)
+
+
+def check_backend(device: str, name: str) -> None:
+    from drivers.base import REGISTRY
+
+    if device not in DEVICES:
+        raise ConfigError(f"unknown device {device!r}; choose one of {list(DEVICES)}",
+                          field="device")
+    known = REGISTRY.names(device)
+    if name not in known:
+        raise ConfigError(f"[{device}] backend {name!r} is unknown; known {device} backends: "
+                          f"{', '.join(known) or '(none installed)'}",
+                          field=f"{device}.backend")
+
+
+async def run_driver(cfg: config_mod.Config, device: str, backend: str | None = None,
+                     stop: asyncio.Event | None = None, ready: Any = None) -> None:
+    """One device node in this process, on wall time (a real device's clock)."""
+    from drivers.base import REGISTRY, BackendContext
+    from drivers.node import Node, serve
+    from drivers.simcell import device_options, make_node
+
+    if device not in DEVICES:
+        raise ConfigError(f"unknown device {device!r}; choose one of {list(DEVICES)}",
+                          field="device")
+    name = backend or getattr(cfg, device).backend
+    check_backend(device, name)
+    node_opts, backend_opts = device_options(cfg, device)
+    clock = WallClock()
+    ctx = BackendContext(clock=clock, world=None, cell_id=cfg.cell.cell_id)
+    impl = REGISTRY.create(device, name, backend_opts, ctx)
+    keys = Keys(cfg.cell.cell_id)
+
+    def make(session: Any) -> Sequence[Node]:
+        return [make_node(device, session, keys, impl, clock, node_opts)]
+
+    await serve(cfg.bus, make, stop, ready)
 
 
 def register(app: typer.Typer) -> None:
     """Add this area's commands to the ``cellctl`` app."""
+
+    @app.command("driver")
+    def driver(
+        device: Annotated[str, typer.Argument(help="arm, hand or camera")],
+        backend: Annotated[str | None, typer.Option(
+            help="backend name (overrides [<device>] backend); see the error for the list")
+        ] = None,
+        config: Annotated[Path | None, typer.Option(help="cell config TOML")] = None,
+        cell: Annotated[str | None, typer.Option(
+            help="cell id (overrides the config's cell id)")] = None,
+        listen: Annotated[list[str] | None, typer.Option(
+            help="zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")] = None,
+        connect: Annotated[list[str] | None, typer.Option(
+            help="zenoh endpoint to connect to (repeatable)")] = None,
+        log_level: Annotated[str, typer.Option(help="debug, info, warning, error")] = "info",
+    ) -> None:
+        """Run one device as a zenoh node until SIGINT/SIGTERM."""
+        from cellctl import log
+
+        log.configure(log_level)
+        if device not in DEVICES:
+            raise ConfigError(f"unknown device {device!r}; choose one of {list(DEVICES)}",
+                              field="device")
+        cfg = load_config(config, cell)
+        cfg.bus = override_bus(cfg.bus, listen, connect)
+        check_backend(device, backend or getattr(cfg, device).backend)
+        asyncio.run(run_driver(cfg, device, backend))
+
+    @app.command("sim")
+    def sim(
+        config: Annotated[Path | None, typer.Option(
+            help="cell config TOML (its sim section sets up the world)")] = None,
+        rate: Annotated[float, typer.Option(help="sim time / wall time (1 = real time)")
+                        ] = 1.0,
+        seed: Annotated[int | None, typer.Option(help="world seed (overrides sim.seed)")
+                        ] = None,
+        listen: Annotated[list[str] | None, typer.Option(
+            help="zenoh endpoint to listen on (default tcp/127.0.0.1:7447; repeatable)")
+        ] = None,
+        cell: Annotated[str | None, typer.Option(
+            help="cell id (overrides the config's cell id)")] = None,
+        log_level: Annotated[str, typer.Option(help="debug, info, warning, error")] = "info",
+    ) -> None:
+        """Run the simulated world and the three device nodes in one process."""
+        from cellctl import log
+        from drivers.simcell import run_sim
+
+        log.configure(log_level)
+        if not rate > 0:
+            raise ConfigError(f"--rate must be > 0, got {rate}", field="rate")
+        cfg = load_config(config, cell)
+        asyncio.run(run_sim(cfg, rate=rate, seed=seed, listen=listen))

@@ -1,0 +1,395 @@
+"""The driver nodes over real loopback zenoh sessions, talked to through the pinned clients."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import re
+from collections.abc import AsyncIterator, Callable, Sequence
+from typing import Any
+from unittest import mock
+
+import numpy as np
+import pytest
+import zenoh
+
+from cellctl.bus import BusConfig, Liveliness, free_port, open_session
+from cellctl.clock import WallClock
+from cellctl.config import from_dict
+from cellctl.errors import CellError, CommandRefused, DeviceError, ProtectiveStop, WireError
+from cellctl.keys import Keys
+from drivers.clients import ArmClient, CameraClient, HandClient
+from drivers.denso.node import ArmNode, ArmNodeConfig
+from drivers.kinect.node import CameraNode, CameraNodeConfig
+from drivers.messages import (
+    Ack,
+    CloseCommand,
+    CloseResult,
+    HandCommand,
+    MoveCommand,
+)
+from drivers.node import Node, serve
+from drivers.reflex.node import HandNode
+from drivers.simcell import run_sim
+from tests.drivers.node_fakes import FakeArm, FakeCamera, PhysHand
+
+DOWN = np.diag([1.0, -1.0, -1.0])
+
+
+@contextlib.asynccontextmanager
+async def running(make: Callable[[zenoh.Session], Sequence[Node]], cell: str = "t",
+                  expect: Sequence[str] = ()) -> AsyncIterator[tuple[zenoh.Session, list[Node]]]:
+    """Serve nodes on a listening session; yield a connected client session once every
+    expected device's liveliness token is visible from it."""
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    stop = asyncio.Event()
+    nodes: list[Node] = []
+    task = asyncio.create_task(serve(BusConfig(listen=[ep]), make, stop, nodes.extend))
+    try:
+        with open_session(BusConfig(connect=[ep])) as client:
+            watch = Liveliness(client, f"cell/{cell}/*/alive")
+            seen: set[str] = set()
+            while not set(expect) <= seen:
+                key, alive = await asyncio.wait_for(watch.queue.get(), 5)
+                if alive:
+                    seen.add(key.split("/")[2])
+            await asyncio.sleep(0.1)  # queryables propagate alongside the tokens
+            yield client, nodes
+            watch.undeclare()
+    finally:
+        stop.set()
+        await asyncio.wait_for(task, 5)
+
+
+def arm_cell(arm: FakeArm, cell: str = "t") -> Callable[[zenoh.Session], Sequence[Node]]:
+    return lambda s: [ArmNode(s, Keys(cell), arm, arm.clock)]
+
+
+def move(z: float, speed: float = 200.0) -> MoveCommand:
+    return MoveCommand(np.array([350.0, 100.0, z]), DOWN, speed=speed)
+
+
+async def raw_query(session: zenoh.Session, key: str, payload: bytes | None) -> CellError:
+    """Send raw bytes; return the typed error the node replied with."""
+    from cellctl.bus import error_from_reply
+
+    def get() -> bytes:
+        for r in session.get(key, payload=payload, timeout=3):
+            sample = r.ok if r.ok is not None else r.err
+            assert sample is not None
+            return bytes(sample.payload.to_bytes())
+        raise AssertionError("no reply")
+
+    return error_from_reply(await asyncio.to_thread(get), key.split("/")[2])
+
+
+# ------------------------------------------------------------------ arm
+
+async def test_arm_moves_and_streams_state_while_moving() -> None:
+    arm = FakeArm(WallClock())
+    async with running(arm_cell(arm), expect=["arm"]) as (client, _):
+        c = ArmClient(client, Keys("t"))
+        states = c.states(maxsize=256)
+        st = await c.move(move(390.0))  # 60 mm at 200 mm/s = 0.3 s
+        await asyncio.sleep(0.1)
+        got = [ArmClient.decode(states.queue.get_nowait()) for _ in range(states.queue.qsize())]
+    assert st.position[2] == pytest.approx(390.0) and not st.moving
+    moving = [s for s in got if s.moving]
+    assert len(moving) >= 5  # ~50 Hz over 0.3 s gives ~15
+    zs = [s.position[2] for s in moving]
+    assert zs == sorted(zs, reverse=True)  # the stream follows the motion down
+    assert got[-1].position[2] == pytest.approx(390.0) and not got[-1].moving
+    seqs = [s.seq for s in got]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+
+
+async def test_arm_stop_during_move_fails_the_move() -> None:
+    arm = FakeArm(WallClock())
+    async with running(arm_cell(arm), expect=["arm"]) as (client, _):
+        c = ArmClient(client, Keys("t"))
+        pending = asyncio.create_task(c.move(move(150.0, speed=100.0)))  # 3 s
+        await asyncio.sleep(0.3)
+        assert arm.moving
+        await asyncio.wait_for(c.stop(), 2)
+        with pytest.raises(DeviceError) as ei:
+            await asyncio.wait_for(pending, 2)
+    assert ei.value.context.get("reason") == "stopped"
+    assert 300.0 < arm.position[2] < 450.0  # halted part-way
+
+
+async def test_arm_protective_stop_is_typed_and_reset_clears_it() -> None:
+    arm = FakeArm(WallClock())
+    async with running(arm_cell(arm), expect=["arm"]) as (client, _):
+        c = ArmClient(client, Keys("t"))
+        with pytest.raises(ProtectiveStop):
+            await c.move(move(-10.0))
+        with pytest.raises(ProtectiveStop, match="reset"):
+            await c.move(move(400.0))
+        await c.reset()
+        st = await c.move(move(440.0))
+    assert st.position[2] == pytest.approx(440.0)
+
+
+def _invalid(msg: Any) -> bytes:
+    """Encode a message skipping its own validation (what a buggy or hostile sender sends)."""
+    with mock.patch.object(type(msg), "validate", lambda self: None):
+        return bytes(msg.encode())
+
+
+BAD_PAYLOADS = [
+    ("arm", "move", b"\x00garbage", "bad magic"),
+    ("arm", "move", Ack("hi").encode(), "expected a MoveCommand"),
+    ("arm", "move", _invalid(MoveCommand(np.zeros(3), DOWN, speed=-5.0)), "speed"),
+    ("arm", "move", _invalid(MoveCommand(np.zeros(3), np.eye(3) * 2)), "orthonormal"),
+    ("arm", "move", None, "needs a MoveCommand"),
+    ("hand", "close", b"CZ\x01\xff\xff\xff\x00", "header length"),
+    ("hand", "close", _invalid(CloseCommand(np.array([50.0, 20, 20]), ceiling=40.0)),
+     "below the ceiling"),
+    ("hand", "close", _invalid(CloseCommand(np.array([20.0, 20.0]), ceiling=80.0)),
+     "shape"),
+    ("hand", "close", HandCommand("open").encode(), "expected a CloseCommand"),
+    ("hand", "hand", _invalid(HandCommand("jump")), "verb"),
+    ("hand", "hand", _invalid(HandCommand("preshape", preshape=float("nan"))), "preshape"),
+    ("hand", "hand", None, "needs a HandCommand"),
+    ("camera", "capture", b"CZ\x01\x02\x00\x00\x00{}", "header"),
+    ("camera", "capture", Ack().encode(), "expected a CaptureRequest"),
+]
+
+
+async def test_bad_payloads_get_typed_errors_naming_the_problem() -> None:
+    clock = WallClock()
+
+    def make(s: zenoh.Session) -> list[Node]:
+        k = Keys("t")
+        return [ArmNode(s, k, FakeArm(clock), clock), HandNode(s, k, PhysHand(clock=clock), clock),
+                CameraNode(s, k, FakeCamera(clock), clock)]
+
+    async with running(make, expect=["arm", "hand", "camera"]) as (client, _):
+        # one at a time: concurrent blocking gets in this process would take every worker
+        # thread of the default executor the Services reply from (bus.query/Service share it)
+        errs = [await raw_query(client, f"cell/t/{dev}/cmd/{verb}", payload)
+                for dev, verb, payload, _ in BAD_PAYLOADS]
+        for (dev, verb, _, needle), err in zip(BAD_PAYLOADS, errs, strict=True):
+            assert isinstance(err, WireError), (dev, verb, err)
+            assert needle in err.message, (dev, verb, err.message)
+            assert err.context["device"] == dev
+        # the nodes are unharmed: a good command still works
+        await ArmClient(client, Keys("t")).move(move(440.0))
+
+
+# ------------------------------------------------------------------ hand
+
+async def test_hand_close_over_the_bus_publishes_tactile_and_the_result() -> None:
+    clock = WallClock()
+    hand = PhysHand(clock=clock, contact_at=(0.3, 0.6, 0.9))
+    async with running(lambda s: [HandNode(s, Keys("t"), hand, clock)],
+                       expect=["hand"]) as (client, nodes):
+        c = HandClient(client, Keys("t"))
+        tactile = c.tactile()
+        from cellctl.bus import Inbox
+
+        res_inbox = Inbox(client, "cell/t/hand/close_result")
+        await asyncio.sleep(0.1)
+        cmd = CloseCommand(np.array([15.0, 15.0, 15.0]), ceiling=60.0, speed=1.5,
+                           final_speed=0.3, preshape=0.2)
+        result = await c.close_until(cmd)
+        await asyncio.sleep(0.15)
+        samples = [HandClient.decode(tactile.queue.get_nowait())
+                   for _ in range(tactile.queue.qsize())]
+        published = CloseResult.decode((await asyncio.wait_for(res_inbox.get(), 2))
+                                       .payload.to_bytes())
+        await c.preshape(0.6)
+        await c.stop()
+        await c.open()
+        with pytest.raises(WireError):
+            await c.command(HandCommand("preshape", preshape=5.0))
+    assert result.reason == "threshold" and result.finger == 0
+    assert np.all(result.spt <= result.peak_after_stop + 1e-9)
+    assert published.seq == result.seq and np.array_equal(published.pressure, result.pressure)
+    # the stopping sample went out on hand/tactile too, with the values the result reports
+    by_seq = {s.seq: s for s in samples}
+    assert result.seq in by_seq
+    np.testing.assert_array_equal(by_seq[result.seq].pressure, result.pressure)
+    assert any(s.closing for s in samples) and not samples[-1].closing
+    # ~40 Hz: no gap in the sequence numbers over loopback
+    seqs = [s.seq for s in samples]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+    verbs = [e[0] for e in hand.events if e[0] != "read"]
+    assert verbs[:2] == ["position", "velocity"] and "stop" in verbs
+    cmds = [e for e in hand.events if e[0] != "read"]
+    # preshape kept the flex and set 0.6; stop; open = stop, then flex 0 at the preshape
+    # reached by then
+    assert cmds[-4][0] == "position" and cmds[-4][2] == pytest.approx(0.6)
+    assert cmds[-3] == cmds[-2] == ("stop",)
+    assert cmds[-1][:2] == ("position", (0.0, 0.0, 0.0))
+    assert isinstance(nodes[0], HandNode) and nodes[0].published >= len(samples)
+
+
+async def test_hand_refuses_a_second_close_with_a_typed_error() -> None:
+    clock = WallClock()
+    hand = PhysHand(clock=clock, contact_at=(3.0, 3.0, 3.0))  # never touches
+    async with running(lambda s: [HandNode(s, Keys("t"), hand, clock)],
+                       expect=["hand"]) as (client, _):
+        c = HandClient(client, Keys("t"))
+        cmd = CloseCommand(np.array([15.0, 15.0, 15.0]), ceiling=60.0, speed=0.1, timeout=0.6)
+        first = asyncio.create_task(c.close_until(cmd))
+        await asyncio.sleep(0.2)
+        with pytest.raises(CommandRefused, match="already closing"):
+            await c.close_until(cmd)
+        assert (await first).reason == "timeout"
+
+
+# ------------------------------------------------------------------ camera
+
+async def test_camera_capture_reference_and_stream() -> None:
+    clock = WallClock()
+    cam = FakeCamera(clock)
+    cfg = CameraNodeConfig(stream_rate=20.0)
+    async with running(lambda s: [CameraNode(s, Keys("t"), cam, clock, cfg)],
+                       expect=["camera"]) as (client, _):
+        c = CameraClient(client, Keys("t"))
+        from cellctl.bus import Inbox
+
+        stream = Inbox(client, "cell/t/camera/depth", maxsize=64)
+        frame = await c.capture()
+        ref = await c.reference()
+        nocolor = await c.capture(color=False)
+        await asyncio.sleep(0.5)
+        streamed = stream.queue.qsize()
+    assert frame.depth.shape == (424, 512) and not frame.reference and frame.color_jpeg.size
+    assert ref.reference and int(ref.depth[210, 260]) == 1100
+    assert nocolor.color_jpeg.size == 0
+    assert 4 <= streamed <= 14  # 20 Hz for ~0.5 s
+
+
+# ------------------------------------------------------------------ two cells, one network
+
+async def test_two_cells_on_one_network_do_not_hear_each_other() -> None:
+    clock = WallClock()
+    arm_a, arm_b = FakeArm(clock), FakeArm(clock)
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    stop = asyncio.Event()
+    # one network: a zenoh router (as between the cells of a plant), everyone its client (peers
+    # do not forward for other peers)
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(open_session(BusConfig(mode="router", listen=[ep])))
+        ta = asyncio.create_task(serve(BusConfig(mode="client", connect=[ep]),
+                                       lambda s: [ArmNode(s, Keys("a"), arm_a, clock)], stop))
+        tb = asyncio.create_task(serve(BusConfig(mode="client", connect=[ep]),
+                                       lambda s: [ArmNode(s, Keys("b"), arm_b, clock)], stop))
+        await _two_cells(ep, stop, ta, tb)
+    assert len(arm_a.moves) == 1 and arm_b.moves == []
+    assert arm_b.position[2] == 450.0 and arm_a.position[2] == pytest.approx(380.0)
+
+
+async def _two_cells(ep: str, stop: asyncio.Event, ta: asyncio.Task[None],
+                     tb: asyncio.Task[None]) -> None:
+    try:
+        with open_session(BusConfig(mode="client", connect=[ep])) as client:
+            watch = Liveliness(client, "cell/**")
+            seen: set[str] = set()
+            while len(seen) < 2:
+                key, _ = await asyncio.wait_for(watch.queue.get(), 5)
+                seen.add(key)
+            assert seen == {"cell/a/arm/alive", "cell/b/arm/alive"}
+            await asyncio.sleep(0.1)
+            states_b = ArmClient(client, Keys("b")).states()
+            await asyncio.sleep(0.7)  # past b's idle heartbeat: we do hear b's own stream
+            heard_b = 0
+            while not states_b.queue.empty():
+                states_b.queue.get_nowait()
+                heard_b += 1
+            assert heard_b >= 1
+            a = ArmClient(client, Keys("a"))
+            await a.move(move(380.0))
+            await a.stop()
+            moving_b = [ArmClient.decode(states_b.queue.get_nowait())
+                        for _ in range(states_b.queue.qsize())]
+    finally:
+        stop.set()
+        await asyncio.wait_for(asyncio.gather(ta, tb), 5)
+    assert moving_b == [] or not any(s.moving for s in moving_b)
+
+
+# ------------------------------------------------------------------ lifecycle
+
+async def test_backend_start_and_close_bracket_the_node() -> None:
+    clock = WallClock()
+    cam = FakeCamera(clock)
+    async with running(lambda s: [CameraNode(s, Keys("t"), cam, clock)], expect=["camera"]):
+        assert cam.started and not cam.closed
+    assert cam.closed
+
+
+async def test_a_node_whose_loop_dies_goes_down_and_serve_says_why() -> None:
+    clock = WallClock()
+
+    class BrokenArm(FakeArm):
+        def state(self) -> Any:
+            raise RuntimeError("encoder bus fault")
+
+    arm = BrokenArm(clock)
+    with pytest.raises(DeviceError, match=r"arm node failed.*encoder bus fault"):
+        await asyncio.wait_for(serve(BusConfig(listen=[f"tcp/127.0.0.1:{free_port()}"]),
+                                     lambda s: [ArmNode(s, Keys("t"), arm, clock)]), 5)
+    assert arm.closed
+
+
+def test_node_configs_name_bad_fields() -> None:
+    from cellctl.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=re.escape("arm.node.state_rate")):
+        ArmNodeConfig(state_rate=0)
+    with pytest.raises(ConfigError, match=re.escape("camera.node.stream_rate")):
+        CameraNodeConfig(stream_rate=100)
+    with pytest.raises(ConfigError, match=re.escape("arm.node.bogus")):
+        ArmNodeConfig.from_options({"bogus": 1})
+
+
+# ------------------------------------------------------------------ cellctl sim / driver
+
+async def test_simcell_serves_all_three_devices_from_one_process() -> None:
+    clock = WallClock()
+    backends = {"arm": FakeArm(clock), "hand": PhysHand(clock=clock),
+                "camera": FakeCamera(clock)}
+    cfg = from_dict({"cell": {"cell_id": "simtest"},
+                     "camera": {"node": {"stream_rate": 5.0}}})
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    stop = asyncio.Event()
+    task = asyncio.create_task(run_sim(cfg, listen=[ep], stop=stop, clock=clock,
+                                       backends=backends))
+    try:
+        with open_session(BusConfig(connect=[ep])) as client:
+            watch = Liveliness(client, "cell/simtest/*/alive")
+            seen: set[str] = set()
+            while len(seen) < 3:
+                key, _ = await asyncio.wait_for(watch.queue.get(), 5)
+                seen.add(key)
+            await asyncio.sleep(0.1)
+            k = Keys("simtest")
+            st = await ArmClient(client, k).move(move(430.0))
+            await HandClient(client, k).preshape(0.3)
+            frame = await CameraClient(client, k).capture()
+    finally:
+        stop.set()
+        await asyncio.wait_for(task, 5)
+    assert seen == {f"cell/simtest/{d}/alive" for d in ("arm", "hand", "camera")}
+    assert st.position[2] == pytest.approx(430.0) and frame.depth.shape == (424, 512)
+    assert all(b.closed for b in backends.values())  # type: ignore[attr-defined]
+
+
+def test_cli_unknown_backend_lists_the_known_ones(capsys: pytest.CaptureFixture[str]) -> None:
+    from cellctl.cli import main
+    from drivers.base import REGISTRY
+
+    assert main(["driver", "hand", "--backend", "nonesuch"]) == 2
+    err = capsys.readouterr().err
+    assert "nonesuch" in err and "known hand backends" in err
+    for name in REGISTRY.names("hand"):
+        assert name in err
+    assert main(["driver", "gripper"]) == 2
+    assert "unknown device 'gripper'" in capsys.readouterr().err
+
