@@ -117,10 +117,14 @@ class CommandServer:
         for verb in CTL_VERBS:
             key = self.keys.ctl(verb)
             self._declared.append(session.declare_queryable(
-                key, lambda q, v=verb: self._hand_off(v, q, "query"), complete=True))
-            self._declared.append(session.declare_subscriber(
-                key, lambda s, v=verb: self._hand_off(v, s, "put")))
+                key, self._callback(verb, "query"), complete=True))
+            self._declared.append(session.declare_subscriber(key, self._callback(verb, "put")))
         supervisor.event_hooks.append(self._publish_event)
+
+    def _callback(self, verb: str, via: str) -> Any:
+        def cb(obj: Any) -> None:  # zenoh thread: hand off only
+            self._hand_off(verb, obj, via)
+        return cb
 
     # zenoh thread: hand off only
     def _hand_off(self, verb: str, obj: Any, via: str) -> None:
