@@ -4,6 +4,7 @@ fake reflex_takktile driver)."""
 from __future__ import annotations
 
 import asyncio
+import itertools
 
 import numpy as np
 import pytest
@@ -28,7 +29,7 @@ async def test_samples_are_well_formed_at_the_period(backend: str, monkeypatch) 
             assert s.pressure.shape == (3, 9) and s.contact.shape == (3, 9)
             assert s.flex.shape == (3,)
         seqs = [s.seq for s in samples]
-        assert all(b > a for a, b in zip(seqs, seqs[1:], strict=False))
+        assert all(b > a for a, b in itertools.pairwise(seqs))
         dt = float(np.median(np.diff([s.stamp for s in samples])))
         assert 0.6 * h.period <= dt <= 1.6 * h.period
 
