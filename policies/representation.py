@@ -1,0 +1,79 @@
+"""How a demonstration is represented for the consistency filter, and the grasp's two-fold symmetry.
+
+Two representations of D = S × A (paper §IV-A) are offered to the one-class SVMs:
+
+- ``"raw"``: the action as recorded, in the robot base frame;
+- ``"relative"``: the action relative to the object — TCP offset from the centroid a along the
+  object's major axis (cosθ, sinθ) and minor axis (−sinθ, cosθ), TCP height above the surface at a,
+  the d-vectors expressed in the object frame (rotated by −θ about z), gripper and pressures
+  unchanged. A teacher with one intention then produces a nearly constant relative action, so a
+  wrong-end, wrong-orientation or missed grasp stands out instead of hiding in the positional
+  spread of lettuces over the pick area.
+
+Measured on the synthetic set with planted inconsistencies (``tests/policies/test_consistency.py``
+prints precision/recall of both) the relative one separates far better and is the default.
+
+Two-fold symmetry, resolved one way everywhere (training targets, augmentation, ``Policy.act``):
+the hand rotated 180° about its approach axis d1 (d2, d3 → −d2, −d3) closes on the same two sides
+of a lettuce with thumb and fingers swapped, a grasp the teacher may use either way. The canonical
+one has its closing axis pointing to the left of the root direction:
+``d2 · (−sinθ, cosθ, 0) ≥ 0``. Demonstrations are mapped to it before the filter and the SVR see
+them, so the regression never averages two opposite d2 targets to nothing.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+Representation = Literal["raw", "relative"]
+REPRESENTATIONS: tuple[str, ...] = ("raw", "relative")
+
+
+def minor_axis(states: Array) -> Array:
+    """(n, 3) unit vectors (−sinθ, cosθ, 0): across the object, left of the root direction."""
+    s = np.atleast_2d(states)
+    return np.column_stack([-s[:, 7], s[:, 6], np.zeros(len(s))])
+
+
+def canonical_actions(states: Array, actions: Array) -> Array:
+    """Map each action to the canonical one of its two 180°-about-d1 equivalents (see above)."""
+    s = np.atleast_2d(np.asarray(states, dtype=float))
+    a = np.array(np.atleast_2d(actions), dtype=float)
+    flip = np.sum(a[:, 6:9] * minor_axis(s), axis=1) < 0.0
+    a[flip, 6:12] *= -1.0
+    return a
+
+
+def relative_actions(states: Array, actions: Array) -> Array:
+    """Actions in the object frame (17 columns, same layout as the action vector)."""
+    s = np.atleast_2d(np.asarray(states, dtype=float))
+    a = np.atleast_2d(np.asarray(actions, dtype=float))
+    c, si = s[:, 6], s[:, 7]
+    norm = np.hypot(c, si)
+    c, si = c / norm, si / norm
+    dx, dy = a[:, 0] - s[:, 0], a[:, 1] - s[:, 1]
+    out = np.empty_like(a)
+    out[:, 0] = dx * c + dy * si  # along the major axis, + toward the root end
+    out[:, 1] = -dx * si + dy * c  # across
+    out[:, 2] = a[:, 2] - s[:, 2]  # below the surface at a
+    for k in range(3):
+        vx, vy, vz = a[:, 3 + 3 * k], a[:, 4 + 3 * k], a[:, 5 + 3 * k]
+        out[:, 3 + 3 * k] = vx * c + vy * si
+        out[:, 4 + 3 * k] = -vx * si + vy * c
+        out[:, 5 + 3 * k] = vz
+    out[:, 12:] = a[:, 12:]
+    return out
+
+
+def demo_space(states: Array, actions: Array, representation: Representation) -> Array:
+    """Rows of D = S × A in the chosen representation (canonical orientation first)."""
+    if representation not in REPRESENTATIONS:
+        raise ValueError(f"representation must be one of {REPRESENTATIONS}, got {representation!r}")
+    a = canonical_actions(states, actions)
+    if representation == "relative":
+        a = relative_actions(states, a)
+    return np.hstack([np.atleast_2d(states), a])

@@ -1,0 +1,312 @@
+"""ε-SVR policy (paper §IV-B, eq. 4–5): fast cross-validated grid search, fit, fused inference.
+
+One RBF ε-SVR per action dimension on standardised inputs and outputs; C and γ per output by a
+grid search minimising the ε-insensitive loss (eq. 4) on grouped validation folds (copies of one
+demonstration never straddle a fold, DESIGN.md "Pitfalls").
+
+Where the time goes (525 demonstrations, 2 augmented copies, 5×5 grid, 5 folds, measured in
+``bench/bench_policy.py``): libsvm's solver, not the kernel; almost all of it in the large-C /
+small-γ corner where it needs 10⁵–10⁶ iterations. So the search
+
+- computes one RBF kernel matrix per γ over all training rows and slices every fold's blocks from
+  it, shared by all 17 outputs and all C (libsvm then only looks kernel values up);
+- walks C upward per (output, γ) and stops when the validation loss has risen twice in a row
+  (the loss along C is unimodal in practice; the skipped points are the slow ones);
+- caps libsvm's iterations (``max_iter``) so a hopeless corner cannot eat the budget; a capped
+  point that ends up best (or within the tie tolerance of best) is re-fitted uncapped before it is
+  chosen, so the choice is always made on exact losses;
+- runs the independent (output, fold) fits of one grid point on a thread pool (libsvm releases the
+  GIL), i.e. on both cores.
+
+``tests/policies/test_svr.py`` checks the choice against a naive per-output ``GridSearchCV``.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import warnings
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from sklearn.exceptions import ConvergenceWarning
+from sklearn.model_selection import GroupKFold
+from sklearn.svm import SVR
+
+Array = NDArray[np.float64]
+Progress = Callable[[str, int, int], None]
+
+C_GRID: tuple[float, ...] = (0.1, 1.0, 10.0, 100.0, 1000.0)
+GAMMA_GRID: tuple[float, ...] = (0.003, 0.01, 0.03, 0.1, 0.3)
+
+
+@dataclass(frozen=True)
+class GridOptions:
+    # Box constraints C tried for every output (ascending order is used for pruning).
+    c_grid: tuple[float, ...] = C_GRID
+    # RBF γ tried, in units of 1/(standardised unit)²; inputs are standardised (12-dim).
+    gamma_grid: tuple[float, ...] = GAMMA_GRID
+    # ε of the ε-insensitive loss (eq. 4), in standardised output units (0.1 σ of each output).
+    epsilon: float = 0.1
+    # Cross-validation folds, grouped by demonstration.
+    n_folds: int = 5
+    # Stop walking C upward for an (output, γ) after this many consecutive loss increases;
+    # 0 disables pruning (exhaustive grid).
+    prune_after_rises: int = 1
+    # libsvm iteration cap during the search (None = unbounded); points that hit it and could win
+    # are re-fitted exactly.
+    max_iter: int | None = 10_000
+    # Threads for the fits (libsvm releases the GIL); default = CPU count.
+    n_jobs: int | None = None
+    # libsvm stopping tolerance (scikit-learn default).
+    tol: float = 1e-3
+
+    def __post_init__(self) -> None:
+        if not self.c_grid or min(self.c_grid) <= 0:
+            raise ValueError("GridOptions.c_grid must be non-empty and positive")
+        if not self.gamma_grid or min(self.gamma_grid) <= 0:
+            raise ValueError("GridOptions.gamma_grid must be non-empty and positive")
+        if not self.epsilon >= 0:
+            raise ValueError("GridOptions.epsilon must be >= 0")
+        if self.n_folds < 2:
+            raise ValueError("GridOptions.n_folds must be >= 2")
+        if self.prune_after_rises < 0:
+            raise ValueError("GridOptions.prune_after_rises must be >= 0")
+        if self.max_iter is not None and self.max_iter < 1:
+            raise ValueError("GridOptions.max_iter must be None or >= 1")
+        if self.n_jobs is not None and self.n_jobs < 1:
+            raise ValueError("GridOptions.n_jobs must be None or >= 1")
+
+
+def eps_loss(y_true: Array, y_pred: Array, epsilon: float) -> float:
+    """Mean ε-insensitive loss, eq. (4)."""
+    return float(np.mean(np.maximum(np.abs(np.asarray(y_true) - np.asarray(y_pred)) - epsilon,
+                                    0.0)))
+
+
+def rbf(x: Array, y: Array, gamma: float) -> Array:
+    """exp(−γ‖x − y‖²) for all pairs, (len(x), len(y))."""
+    if len(x) * len(y) <= 20_000:
+        d2 = np.sum((x[:, None, :] - y[None, :, :]) ** 2, axis=2)
+    else:
+        d2 = (np.sum(x * x, axis=1)[:, None] + np.sum(y * y, axis=1)[None, :]
+              - 2.0 * (x @ y.T))
+        np.maximum(d2, 0.0, out=d2)
+    return np.exp(-gamma * d2)
+
+
+def grouped_folds(groups: NDArray[np.int64], n_folds: int) -> list[tuple[NDArray[np.intp],
+                                                                           NDArray[np.intp]]]:
+    n_groups = len(np.unique(groups))
+    if n_groups < n_folds:
+        raise ValueError(f"{n_groups} demonstrations cannot fill {n_folds} folds")
+    dummy = np.zeros((len(groups), 1))
+    return list(GroupKFold(n_splits=n_folds).split(dummy, groups=groups))
+
+
+@dataclass
+class GridResult:
+    losses: Array  # (n_out, n_gamma, n_C) mean validation ε-loss; NaN = pruned
+    capped: NDArray[np.bool_]  # (n_out, n_gamma, n_C) a fit hit the iteration cap
+    best_c: Array  # (n_out,)
+    best_gamma: Array  # (n_out,)
+    best_loss: Array  # (n_out,)
+    n_fits: int
+    seconds: float
+    constant: NDArray[np.bool_]  # outputs with no variance (not searched)
+
+    def summary(self, names: tuple[str, ...]) -> dict[str, Any]:
+        return {
+            "n_fits": self.n_fits, "seconds": round(self.seconds, 3),
+            "per_output": {
+                n: {"C": float(c), "gamma": float(g), "cv_eps_loss": float(lo),
+                    "constant": bool(k)}
+                for n, c, g, lo, k in zip(names, self.best_c, self.best_gamma, self.best_loss,
+                                          self.constant, strict=True)
+            },
+        }
+
+
+def _fit_eval(k_tr: Array, y_tr: Array, k_va: Array, y_va: Array, c: float, eps: float,
+              max_iter: int | None, tol: float) -> tuple[float, bool, bool]:
+    """(validation ε-loss, hit the iteration cap, some |α| at the box bound C)."""
+    m = SVR(kernel="precomputed", C=c, epsilon=eps, tol=tol,
+            max_iter=-1 if max_iter is None else max_iter)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        m.fit(k_tr, y_tr)
+    capped = max_iter is not None and int(np.max(m.n_iter_)) >= max_iter
+    bounded = bool(m.dual_coef_.size and np.max(np.abs(m.dual_coef_)) >= c * (1.0 - 1e-6))
+    return eps_loss(y_va, m.predict(k_va), eps), capped, bounded
+
+
+def grid_search(x: Array, y: Array, groups: NDArray[np.int64], options: GridOptions | None = None,
+                progress: Progress | None = None) -> GridResult:
+    """Per-output (C, γ) minimising the grouped-CV ε-loss; ``x``, ``y`` standardised."""
+    opt = options or GridOptions()
+    t0 = time.perf_counter()
+    n_out = y.shape[1]
+    cs, gs = np.asarray(opt.c_grid, float), np.asarray(opt.gamma_grid, float)
+    order_c = np.argsort(cs)
+    folds = grouped_folds(groups, opt.n_folds)
+    constant = np.ptp(y, axis=0) <= 1e-12
+    losses = np.full((n_out, len(gs), len(cs)), np.nan)
+    capped = np.zeros_like(losses, dtype=bool)
+    live_outputs = [k for k in range(n_out) if not constant[k]]
+    n_fits = 0
+    jobs = opt.n_jobs or os.cpu_count() or 1
+    total = len(gs) * len(cs)
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        for gi, g in enumerate(gs):
+            kfull = rbf(x, x, g)
+            blocks = [(np.ascontiguousarray(kfull[np.ix_(tr, tr)]),
+                       np.ascontiguousarray(kfull[np.ix_(va, tr)]), tr, va) for tr, va in folds]
+            del kfull
+            rises = dict.fromkeys(live_outputs, 0)
+            free = dict.fromkeys(live_outputs, False)  # box inactive at the last C
+            for step, ci in enumerate(order_c):
+                for k in live_outputs:
+                    if free[k]:
+                        # No α reached the bound C, so every larger C has the same optimum:
+                        # the same loss, exactly, without a fit.
+                        prev_ci = order_c[step - 1]
+                        losses[k, gi, ci] = losses[k, gi, prev_ci]
+                active = [k for k in live_outputs if not free[k] and (
+                    opt.prune_after_rises == 0 or rises[k] < opt.prune_after_rises)]
+                futs = {(k, f): pool.submit(_fit_eval, ktr, y[tr, k], kva, y[va, k], cs[ci],
+                                            opt.epsilon, opt.max_iter, opt.tol)
+                        for k in active for f, (ktr, kva, tr, va) in enumerate(blocks)}
+                n_fits += len(futs)
+                for k in active:
+                    res = [futs[(k, f)].result() for f in range(len(blocks))]
+                    losses[k, gi, ci] = float(np.mean([r[0] for r in res]))
+                    capped[k, gi, ci] = any(r[1] for r in res)
+                    free[k] = not any(r[1] or r[2] for r in res)
+                    if step > 0:
+                        prev = losses[k, gi, order_c[step - 1]]
+                        rises[k] = rises[k] + 1 if losses[k, gi, ci] > prev else 0
+                if progress:
+                    progress("grid search", gi * len(cs) + step + 1, total)
+            # exact re-fit of capped points that could still win
+        for k in live_outputs:
+            for _ in range(len(gs) * len(cs)):
+                flat = np.nanargmin(losses[k])
+                gi, ci = np.unravel_index(flat, losses[k].shape)
+                if not capped[k, gi, ci]:
+                    break
+                g = gs[gi]
+                kfull = rbf(x, x, g)
+                res = [_fit_eval(np.ascontiguousarray(kfull[np.ix_(tr, tr)]), y[tr, k],
+                                 np.ascontiguousarray(kfull[np.ix_(va, tr)]), y[va, k], cs[ci],
+                                 opt.epsilon, None, opt.tol) for tr, va in folds]
+                n_fits += len(res)
+                losses[k, gi, ci] = float(np.mean([r[0] for r in res]))
+                capped[k, gi, ci] = False
+    best_c = np.full(n_out, cs[order_c[0]])
+    best_g = np.full(n_out, gs[0])
+    best_l = np.zeros(n_out)
+    for k in live_outputs:
+        gi, ci = np.unravel_index(np.nanargmin(losses[k]), losses[k].shape)
+        best_c[k], best_g[k], best_l[k] = cs[ci], gs[gi], losses[k, gi, ci]
+    return GridResult(losses, capped, best_c, best_g, best_l, n_fits,
+                      time.perf_counter() - t0, constant)
+
+
+@dataclass
+class FittedSVR:
+    """17 fitted ε-SVRs reduced to arrays (standardised space), ready for fused inference."""
+
+    support_vectors: Array  # (m, 12) union of every output's support vectors
+    dual_coef: Array  # (m, n_out); zero where a row is not a support vector of that output
+    intercept: Array  # (n_out,) = −b_k of eq. (5)
+    gamma: Array  # (n_out,)
+    c: Array  # (n_out,)
+    epsilon: float
+    groups: list[tuple[float, NDArray[np.intp], NDArray[np.intp]]] = field(
+        default_factory=list, repr=False)  # (γ, rows of the union, outputs) per distinct γ
+
+    def __post_init__(self) -> None:
+        self.regroup()
+
+    def regroup(self) -> None:
+        self.groups = []
+        for g in np.unique(self.gamma):
+            outs = np.flatnonzero(self.gamma == g)
+            rows = np.flatnonzero(np.any(self.dual_coef[:, outs] != 0.0, axis=1))
+            if len(rows):
+                self.groups.append((float(g), rows, outs))
+        self._prepared = [(g, np.ascontiguousarray(self.support_vectors[rows]),
+                           np.ascontiguousarray(self.dual_coef[np.ix_(rows, outs)]), outs)
+                          for g, rows, outs in self.groups]
+
+    def predict(self, z: Array) -> Array:
+        """Eq. (5) fused: one kernel per distinct γ against the union of SVs, then dot products."""
+        z = np.atleast_2d(z)
+        out = np.broadcast_to(self.intercept, (len(z), len(self.intercept))).copy()
+        for g, sv, w, outs in self._prepared:
+            out[:, outs] += rbf(z, sv, g) @ w
+        return out
+
+
+def fit(x: Array, y: Array, c: Array, gamma: Array, epsilon: float, n_jobs: int | None = None,
+        tol: float = 1e-3) -> tuple[FittedSVR, list[SVR | None]]:
+    """Fit one ε-SVR per output (precomputed kernel shared per γ); constant outputs get no SVR."""
+    n_out = y.shape[1]
+    models: list[SVR | None] = [None] * n_out
+    intercept = np.zeros(n_out)
+    coef_cols: list[dict[int, float]] = [{} for _ in range(n_out)]
+    constant = np.ptp(y, axis=0) <= 1e-12
+    for k in np.flatnonzero(constant):
+        intercept[k] = float(y[0, k])
+
+    def one(k: int, kmat: Array) -> tuple[int, SVR]:
+        m = SVR(kernel="precomputed", C=float(c[k]), epsilon=epsilon, tol=tol)
+        m.fit(kmat, y[:, k])
+        return k, m
+
+    with ThreadPoolExecutor(max_workers=n_jobs or os.cpu_count() or 1) as pool:
+        for g in np.unique(gamma):
+            outs = [k for k in np.flatnonzero(gamma == g) if not constant[k]]
+            if not outs:
+                continue
+            kmat = rbf(x, x, float(g))
+            for k, m in pool.map(lambda kk, km=kmat: one(kk, km), outs):
+                models[k] = m
+                intercept[k] = float(m.intercept_[0])
+                for i, a in zip(m.support_, m.dual_coef_[0], strict=True):
+                    coef_cols[k][int(i)] = float(a)
+    rows = sorted({i for col in coef_cols for i in col})
+    pos = {r: j for j, r in enumerate(rows)}
+    w = np.zeros((len(rows), n_out))
+    for k, col in enumerate(coef_cols):
+        for i, a in col.items():
+            w[pos[i], k] = a
+    sv = x[np.asarray(rows, dtype=np.intp)] if rows else np.zeros((0, x.shape[1]))
+    fitted = FittedSVR(np.asarray(sv, float), w, intercept, np.asarray(gamma, float).copy(),
+                       np.asarray(c, float).copy(), float(epsilon))
+    return fitted, models
+
+
+def from_sklearn(models: list[SVR], n_features: int) -> FittedSVR:
+    """Fused form of RBF-kernel scikit-learn SVRs (one per output), e.g. for comparison."""
+    svs: list[Array] = []
+    cols: list[tuple[int, int, Array]] = []
+    start = 0
+    for k, m in enumerate(models):
+        sv = np.asarray(m.support_vectors_, float).reshape(-1, n_features)
+        svs.append(sv)
+        cols.append((k, start, np.asarray(m.dual_coef_, float).ravel()))
+        start += len(sv)
+    w = np.zeros((start, len(models)))
+    for k, s0, a in cols:
+        w[s0:s0 + len(a), k] = a
+    return FittedSVR(
+        np.vstack(svs) if svs else np.zeros((0, n_features)), w,
+        np.array([float(m.intercept_[0]) for m in models]),
+        np.array([float(m._gamma) for m in models]), np.array([float(m.C) for m in models]),
+        float(models[0].epsilon),
+    )
