@@ -293,8 +293,8 @@ async def test_slave_mode_missed_period_faults(server) -> None:
     arm = make_arm(server, slave_mode=True)
     await arm.start()
     loop = asyncio.get_running_loop()
-    # The host stalls for 150 ms mid-motion (the RC8 would see an empty buffer).
-    loop.call_later(0.1, time.sleep, 0.15)
+    # The host stalls for 300 ms mid-motion (the RC8 would see an empty buffer).
+    loop.call_later(0.1, time.sleep, 0.3)
     with pytest.raises(ProtectiveStop) as ei:
         await arm.move(cmd(350.0, 100.0, 370.0, speed=100.0))
     assert ei.value.code == "0x83204071" and "8 ms" in ei.value.message

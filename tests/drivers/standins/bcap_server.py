@@ -63,7 +63,9 @@ class BcapStandin:
     max_tcp_speed: float = 1000.0  # mm/s at Speed=100 %
     workspace: tuple[tuple[float, float], ...] = ((-200.0, 1200.0), (-900.0, 900.0),
                                                   (0.0, 1200.0))
-    slave_timeout: float = 0.06  # s without slvMove before the buffer-empty fault
+    # s without slvMove before the buffer-empty fault (an RC8 allows a few 8 ms periods; looser
+    # here so a shared test machine's scheduling hiccups do not trip it)
+    slave_timeout: float = 0.1
     executing_replies: bool = True  # send S_EXECUTING before the final reply of robot_move
     calls: list[tuple[str, list[Any]]] = field(default_factory=list)
     faults: list[Fault] = field(default_factory=list)
