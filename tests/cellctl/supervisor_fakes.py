@@ -7,6 +7,7 @@ import asyncio
 import dataclasses
 from typing import Any
 
+import cv2
 import numpy as np
 
 from cellctl.config import Config
@@ -55,10 +56,17 @@ class World:
             self.pos = np.array([450.0, -170.0] if self.placed % 2 else [640.0, 70.0])
 
 
-def frame(world: World, reference: bool = False) -> DepthFrame:
+_JPEG = np.frombuffer(cv2.imencode(".jpg", np.full((24, 32, 3), 90, np.uint8))[1].tobytes(),
+                      np.uint8)
+
+
+def frame(world: World, reference: bool = False, color: bool = True) -> DepthFrame:
     world.seq += 1
     d = np.full((H, W), TABLE_MM, np.uint16) if reference else world.depth()
-    return DepthFrame(stamp=float(world.seq), seq=world.seq, depth=d, reference=reference)
+    jpeg = _JPEG.copy() if color and not reference else np.zeros(0, np.uint8)
+    return DepthFrame(stamp=float(world.seq), seq=world.seq, depth=d, reference=reference,
+                      color_jpeg=jpeg, color_width=32 if jpeg.size else 0,
+                      color_height=24 if jpeg.size else 0)
 
 
 class Gate:
@@ -191,7 +199,7 @@ class FakeCamera:
 
     async def capture(self, color: bool = True, timeout: float | None = None) -> DepthFrame:
         await self.gate.check("capture")
-        return frame(self.world)
+        return frame(self.world, color=color)
 
     async def reference(self, timeout: float | None = None) -> DepthFrame:
         await self.gate.check("reference")
