@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from cellctl.clock import FakeClock
 from cellctl.cli import main as cli_main
+from cellctl.clock import FakeClock
 from cellctl.mcap_io import is_intact, iter_json, recover, summarize
 from cellctl.recorder import TOPICS, Recorder, recover_leftovers
 from cellctl.settings import RecorderSettings
