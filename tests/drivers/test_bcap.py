@@ -335,3 +335,14 @@ def test_config_errors_name_the_field(options, field) -> None:
     with pytest.raises(ConfigError) as ei:
         REGISTRY.create("arm", "bcap", options, BackendContext(clock=WallClock()))
     assert ei.value.field == field
+
+
+async def test_slave_buffer_full_resends_the_same_pose(server) -> None:
+    arm = make_arm(server, slave_mode=True)
+    await arm.start()
+    server.inject("error", function="slvMove", code=0x83201483 - (1 << 32))  # E_BUF_FULL
+    await arm.move(cmd(350.0, 100.0, 410.0, speed=200.0))
+    assert server.slave_moves == 25  # every pose accepted once
+    assert server.names().count("slvMove") == 26 and arm.slave_stats.commands == 26
+    np.testing.assert_allclose(arm.state().position, [350, 100, 410], atol=1e-6)
+    await arm.close()
