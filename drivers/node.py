@@ -31,6 +31,7 @@ from cellctl.wire import Message
 
 M = TypeVar("M", bound=Message)
 T = TypeVar("T")
+S = TypeVar("S")  # what a watched stream yields once decoded
 
 NODE_OPTIONS = "node"  # [<device>.node] sub-table: the node's own settings, not the backend's
 
@@ -215,7 +216,7 @@ async def serve(bus: BusConfig, make_nodes: Callable[[zenoh.Session], Sequence[N
             loop.remove_signal_handler(sig)
 
 
-class StreamWatch(Generic[M]):
+class StreamWatch(Generic[S]):
     """Staleness watchdog on a received stream (frozen node ≠ dead node, DESIGN pitfalls).
 
     ``inbox`` is anything with an ``async get()`` (a :class:`cellctl.bus.Inbox`); ``decode``
@@ -224,7 +225,7 @@ class StreamWatch(Generic[M]):
     """
 
     def __init__(self, inbox: Any, max_age: float, clock: Clock,
-                 decode: Callable[[Any], M] | None = None, name: str = "stream") -> None:
+                 decode: Callable[[Any], S] | None = None, name: str = "stream") -> None:
         if not max_age > 0:
             raise ConfigError(f"max_age of the {name} watchdog must be > 0 s, got {max_age}",
                               field="max_age")
@@ -233,7 +234,7 @@ class StreamWatch(Generic[M]):
         self.clock = clock
         self.decode = decode
         self.name = name
-        self.latest: M | None = None
+        self.latest: S | None = None
         self.last_arrival: float | None = None
         self.received = 0
         self._since = clock.now()
@@ -259,19 +260,18 @@ class StreamWatch(Generic[M]):
             f"{self.name}: {what} for {age:.2f} s (limit {self.max_age:.2f} s); its node may "
             "be frozen or cut off — treat the device as gone", device=self.name, age=age)
 
-    def _accept(self, raw: Any) -> M:
+    def _accept(self, raw: Any) -> S:
         msg = self.decode(raw) if self.decode is not None else raw
         self.latest = msg
         self.last_arrival = self.clock.now()
         self.received += 1
         return msg
 
-    async def get(self) -> M:
+    async def get(self) -> S:
         """The next sample; DeviceTimeout if none arrives within ``max_age`` of the last one."""
         ref = self.last_arrival if self.last_arrival is not None else self._since
-        remaining = ref + self.max_age - self.clock.now()
         getter = asyncio.ensure_future(self.inbox.get())
-        timer = asyncio.ensure_future(self.clock.sleep(max(remaining, 0.0)))
+        timer = asyncio.ensure_future(self._until(ref + self.max_age))
         try:
             await asyncio.wait({getter, timer}, return_when=asyncio.FIRST_COMPLETED)
         finally:
@@ -281,6 +281,10 @@ class StreamWatch(Generic[M]):
         if getter.done() and not getter.cancelled():
             return self._accept(getter.result())
         raise self._timeout()
+
+    async def _until(self, deadline: float) -> None:
+        # remaining time measured when the timer starts, not when it was created
+        await self.clock.sleep(max(deadline - self.clock.now(), 0.0))
 
     async def run(self) -> None:
         """Consume the stream forever, keeping ``latest`` and the age up to date."""

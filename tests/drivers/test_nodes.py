@@ -381,9 +381,14 @@ async def test_simcell_serves_all_three_devices_from_one_process() -> None:
     assert all(b.closed for b in backends.values())  # type: ignore[attr-defined]
 
 
-def test_cli_unknown_backend_lists_the_known_ones(capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_unknown_backend_lists_the_known_ones(capsys: pytest.CaptureFixture[str],
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    from cellctl import log
     from cellctl.cli import main
     from drivers.base import REGISTRY
+
+    # structlog is global: bound to capsys's stream it would write to a closed file later
+    monkeypatch.setattr(log, "configure", lambda *a, **k: None)
 
     assert main(["driver", "hand", "--backend", "nonesuch"]) == 2
     err = capsys.readouterr().err
