@@ -94,7 +94,7 @@ def write_model(out_dir: str | os.PathLike[str], arrays: dict[str, NDArray[Any]]
     old: Path | None = None
     try:
         with open(tmp / "model.npz", "wb") as fh:
-            np.savez(fh, **{k: np.asarray(v) for k, v in arrays.items()})
+            np.savez(fh, **{k: np.asarray(v) for k, v in arrays.items()})  # type: ignore[arg-type]
             fh.flush()
             os.fsync(fh.fileno())
         for name, obj in (("model.json", meta), ("report.json", report)):

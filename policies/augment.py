@@ -7,8 +7,8 @@ demonstration is one the teacher could have given:
   plane (x_a, y_a, p_x, p_y);
 - the gripper flipped 180° about its approach axis *together with the scene*: a rotation by π about
   the vertical through the TCP p, applied to the lettuce (a → 2p − a, θ → θ + π, so the root end
-  keeps its point b) and to the hand (d-vectors' x, y negated). Flipping only the hand would give one
-  state two opposite d2 targets which a regression averages to nothing; this way the canonical
+  keeps its point b) and to the hand (d-vectors' x, y negated). Flipping only the hand would give
+  one state two opposite d2 targets which a regression averages to nothing; this way the canonical
   closing side (``representation.canonical_actions``) is preserved: the flipped copy is canonical
   too;
 - Gaussian noise (σ = 25 mm by default) on x_a, y_a, z_a only: the state is perturbed, the target

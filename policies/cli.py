@@ -60,8 +60,11 @@ def train_cmd(
     from policies.train import TrainOptions, train
 
     try:
-        fopt = FilterOptions(**{k: v for k, v in (("nu_d", nu_d), ("nu_s", nu_s))
-                                if v is not None})
+        fopt = FilterOptions()
+        if nu_d is not None:
+            fopt = replace(fopt, nu_d=nu_d)
+        if nu_s is not None:
+            fopt = replace(fopt, nu_s=nu_s)
         opt = TrainOptions(use_filter=not no_filter, filter=fopt,
                            augment=replace(AugmentOptions(), enabled=not no_augment), seed=seed)
     except ValueError as err:
@@ -76,7 +79,8 @@ def train_cmd(
     c = t1["consistent_only"]["groups"]
     typer.echo(f"model written to {out} (checksum {report['checksum'][:12]})")
     typer.echo(f"demonstrations: {report['n_demos']}, kept {report['n_kept']}, "
-               f"rejected {len(report['rejected'])}; training took {report['timings']['total_s']:.1f} s")
+               f"rejected {len(report['rejected'])}; "
+               f"training took {report['timings']['total_s']:.1f} s")
     for g, v in c.items():
         inc = t1.get("including_inconsistent", {}).get("groups", {}).get(g, {})
         fmt = (lambda x: "n/a" if x is None else f"{x:.3f}")  # noqa: E731

@@ -76,7 +76,8 @@ class Policy:
         except (KeyError, ValueError, TypeError) as err:
             raise PolicyError(f"model arrays are incomplete ({err}); retrain the model") from None
         shapes_ok = (
-            self.state_scaler.mean.shape == (N_STATE,) and self.state_scaler.scale.shape == (N_STATE,)
+            self.state_scaler.mean.shape == (N_STATE,)
+            and self.state_scaler.scale.shape == (N_STATE,)
             and self.action_scaler.mean.shape == (N_ACTION,)
             and self.action_scaler.scale.shape == (N_ACTION,)
             and self.svr.support_vectors.shape[1:] == (N_STATE,)

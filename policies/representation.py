@@ -57,8 +57,10 @@ def relative_actions(states: Array, actions: Array) -> Array:
     c, si = c / norm, si / norm
     dx, dy = a[:, 0] - s[:, 0], a[:, 1] - s[:, 1]
     out = np.empty_like(a)
-    out[:, 0] = dx * c + dy * si  # along the major axis, + toward the root end
-    out[:, 1] = -dx * si + dy * c  # across
+    # offsets as fractions of the object's length and width: "a little toward the root end" is
+    # then one number for small and large lettuces alike
+    out[:, 0] = (dx * c + dy * si) / np.maximum(s[:, 4], 1.0)  # along the major axis, + = root
+    out[:, 1] = (-dx * si + dy * c) / np.maximum(s[:, 5], 1.0)  # across
     out[:, 2] = a[:, 2] - s[:, 2]  # below the surface at a
     for k in range(3):
         vx, vy, vz = a[:, 3 + 3 * k], a[:, 4 + 3 * k], a[:, 5 + 3 * k]

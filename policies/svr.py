@@ -194,24 +194,23 @@ def grid_search(x: Array, y: Array, groups: NDArray[np.int64], options: GridOpti
             # exact re-fit of capped points that could still win
         for k in live_outputs:
             for _ in range(len(gs) * len(cs)):
-                flat = np.nanargmin(losses[k])
-                gi, ci = np.unravel_index(flat, losses[k].shape)
-                if not capped[k, gi, ci]:
+                bi, bj = (int(v) for v in np.unravel_index(np.nanargmin(losses[k]),
+                                                            losses[k].shape))
+                if not capped[k, bi, bj]:
                     break
-                g = gs[gi]
-                kfull = rbf(x, x, g)
+                kfull = rbf(x, x, float(gs[bi]))
                 res = [_fit_eval(np.ascontiguousarray(kfull[np.ix_(tr, tr)]), y[tr, k],
-                                 np.ascontiguousarray(kfull[np.ix_(va, tr)]), y[va, k], cs[ci],
+                                 np.ascontiguousarray(kfull[np.ix_(va, tr)]), y[va, k], cs[bj],
                                  opt.epsilon, None, opt.tol) for tr, va in folds]
                 n_fits += len(res)
-                losses[k, gi, ci] = float(np.mean([r[0] for r in res]))
-                capped[k, gi, ci] = False
+                losses[k, bi, bj] = float(np.mean([r[0] for r in res]))
+                capped[k, bi, bj] = False
     best_c = np.full(n_out, cs[order_c[0]])
     best_g = np.full(n_out, gs[0])
     best_l = np.zeros(n_out)
     for k in live_outputs:
-        gi, ci = np.unravel_index(np.nanargmin(losses[k]), losses[k].shape)
-        best_c[k], best_g[k], best_l[k] = cs[ci], gs[gi], losses[k, gi, ci]
+        bi, bj = (int(v) for v in np.unravel_index(np.nanargmin(losses[k]), losses[k].shape))
+        best_c[k], best_g[k], best_l[k] = cs[bj], gs[bi], losses[k, bi, bj]
     return GridResult(losses, capped, best_c, best_g, best_l, n_fits,
                       time.perf_counter() - t0, constant)
 
@@ -270,21 +269,21 @@ def fit(x: Array, y: Array, c: Array, gamma: Array, epsilon: float, n_jobs: int 
 
     with ThreadPoolExecutor(max_workers=n_jobs or os.cpu_count() or 1) as pool:
         for g in np.unique(gamma):
-            outs = [k for k in np.flatnonzero(gamma == g) if not constant[k]]
+            outs = [int(k) for k in np.flatnonzero(gamma == g) if not constant[k]]
             if not outs:
                 continue
             kmat = rbf(x, x, float(g))
-            for k, m in pool.map(lambda kk, km=kmat: one(kk, km), outs):
-                models[k] = m
-                intercept[k] = float(m.intercept_[0])
+            for kk, m in pool.map(lambda j, km=kmat: one(j, km), outs):
+                models[kk] = m
+                intercept[kk] = float(m.intercept_[0])
                 for i, a in zip(m.support_, m.dual_coef_[0], strict=True):
-                    coef_cols[k][int(i)] = float(a)
+                    coef_cols[kk][int(i)] = float(a)
     rows = sorted({i for col in coef_cols for i in col})
-    pos = {r: j for j, r in enumerate(rows)}
+    pos = {r: j for j, r in enumerate(rows)}  # training row -> row of the SV union
     w = np.zeros((len(rows), n_out))
-    for k, col in enumerate(coef_cols):
+    for kk, col in enumerate(coef_cols):
         for i, a in col.items():
-            w[pos[i], k] = a
+            w[pos[i], kk] = a
     sv = x[np.asarray(rows, dtype=np.intp)] if rows else np.zeros((0, x.shape[1]))
     fitted = FittedSVR(np.asarray(sv, float), w, intercept, np.asarray(gamma, float).copy(),
                        np.asarray(c, float).copy(), float(epsilon))

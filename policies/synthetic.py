@@ -92,7 +92,7 @@ def make_demos(n: int, inconsistent_share: float = 0.1, seed: int = 0,
     flip = rng.random(n) < flip_share
     a[flip, 6:12] *= -1.0
     labels = np.full(n, CONSISTENT, dtype="<U20")
-    n_bad = int(round(inconsistent_share * n))
+    n_bad = round(inconsistent_share * n)
     bad = rng.choice(n, size=n_bad, replace=False)
     for k, i in enumerate(bad):
         kind = INCONSISTENT_KINDS[k % len(INCONSISTENT_KINDS)]

@@ -97,7 +97,7 @@ def r2_table(y_true: Array, y_pred: Array) -> dict[str, Any]:
     by_name = dict(zip(ACTION_COLUMNS, cols, strict=True))
     groups: dict[str, Any] = {}
     for g, names in ACTION_GROUPS.items():
-        vals = [by_name[n] for n in names if by_name[n] is not None]
+        vals = [v for n in names if (v := by_name[n]) is not None]
         groups[g] = {"r2_mean": float(np.mean(vals)) if vals else None,
                      "r2_std": float(np.std(vals)) if vals else None, "n_columns": len(vals)}
     return {"groups": groups, "columns": by_name}
@@ -139,7 +139,8 @@ def model_arrays(fp: FittedPolicy, state_model: OneClassModel) -> dict[str, NDAr
         "sv": fp.svr.support_vectors, "dual_coef": fp.svr.dual_coef,
         "intercept": fp.svr.intercept, "gamma": fp.svr.gamma, "C": fp.svr.c,
         "oc_sv": state_model.support_vectors, "oc_coef": state_model.dual_coef,
-        "oc_intercept": np.asarray(state_model.intercept), "oc_gamma": np.asarray(state_model.gamma),
+        "oc_intercept": np.asarray(state_model.intercept),
+        "oc_gamma": np.asarray(state_model.gamma),
         "oc_nu": np.asarray(state_model.nu), "oc_mean": state_model.scaler.mean,
         "oc_scale": state_model.scaler.scale,
     }
@@ -152,8 +153,8 @@ def versions() -> dict[str, str]:
             "python": platform.python_version()}
 
 
-def train(demos: Demonstrations, out_dir: str | os.PathLike[str], options: TrainOptions | None = None,
-          progress: Progress | None = None) -> dict[str, Any]:
+def train(demos: Demonstrations, out_dir: str | os.PathLike[str],
+          options: TrainOptions | None = None, progress: Progress | None = None) -> dict[str, Any]:
     """Run Algorithm 1 on ``demos`` and write the artifact to ``out_dir``; returns the report."""
     opt = options or TrainOptions()
     t0 = time.perf_counter()
@@ -169,7 +170,7 @@ def train(demos: Demonstrations, out_dir: str | os.PathLike[str], options: Train
     a = canonical_actions(s, demos.actions)
     rng = np.random.default_rng(opt.seed)
     perm = rng.permutation(n)
-    n_val = max(2, int(round(opt.validation_share * n)))
+    n_val = max(2, round(opt.validation_share * n))
     val, tr = np.sort(perm[:n_val]), np.sort(perm[n_val:])
 
     if progress:
@@ -261,7 +262,8 @@ def train(demos: Demonstrations, out_dir: str | os.PathLike[str], options: Train
     try:
         checksum = artifact.write_model(out_dir, model_arrays(main, state_model), meta, report)
     except OSError as err:
-        raise PolicyError(f"cannot write the model to {out_dir}: {err}", path=str(out_dir)) from None
+        raise PolicyError(f"cannot write the model to {out_dir}: {err}",
+                          path=str(out_dir)) from None
     report["checksum"] = checksum
     if progress:
         progress("writing model", 1, 1)

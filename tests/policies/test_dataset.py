@@ -33,7 +33,8 @@ def test_round_trip_and_column_order(tmp_path: Path, good) -> None:
     assert list(d.rows) == list(range(8))
     # same data, columns shuffled: accepted and returned in canonical order
     perm = np.random.default_rng(0).permutation(len(header))
-    p2 = _write(tmp_path / "d2.csv", [header[i] for i in perm], [[r[i] for i in perm] for r in rows])
+    p2 = _write(tmp_path / "d2.csv", [header[i] for i in perm],
+                [[r[i] for i in perm] for r in rows])
     d2 = load_demos(p2)
     np.testing.assert_array_equal(d2.states, d.states)
     np.testing.assert_array_equal(d2.actions, d.actions)
@@ -48,7 +49,8 @@ def test_constant_action_column_is_legitimate(tmp_path: Path, good) -> None:
     assert np.all(d.actions[:, ACTION_COLUMNS.index("pre")] == 0.3)
 
 
-def _mutate(kind: str, header: list[str], rows: list[list[str]]) -> tuple[list[str], list[list[str]]]:
+def _mutate(kind: str, header: list[str], rows: list[list[str]]
+            ) -> tuple[list[str], list[list[str]]]:
     h, r = list(header), [list(x) for x in rows]
     if kind == "missing":
         j = h.index("w_c")
