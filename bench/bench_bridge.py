@@ -41,8 +41,8 @@ def make_samples(n: int, seed: int) -> list[TactileSample]:
         p = rng.normal(0.0, 1.5, (3, 9))
         for k in range(3):
             p[k] += max(0, i - starts[k]) * rates[k] * PATTERN
-        p = np.clip(p, -10, 127).astype(np.float32)
-        out.append(TactileSample(stamp=i * 0.025, seq=i, pressure=p, contact=p > 4.0,
+        p32 = np.clip(p, -10, 127).astype(np.float32)
+        out.append(TactileSample(stamp=i * 0.025, seq=i, pressure=p32, contact=p32 > 4.0,
                                  flex=np.full(3, 0.01 * i, np.float32)))
     return out
 
