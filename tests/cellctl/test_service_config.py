@@ -1,0 +1,91 @@
+"""Shipped service files: config examples load, the production ACL is enforced by zenoh, the
+systemd units verify."""
+
+from __future__ import annotations
+
+import asyncio
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from cellctl.bus import BusConfig, free_port, open_session
+from cellctl.clock import FakeClock
+from cellctl.commands import CommandServer, put_command, query_command
+from cellctl.config import load
+from cellctl.errors import DeviceTimeout
+from cellctl.settings import load_settings
+from cellctl.supervisor import Supervisor
+from tests.cellctl.supervisor_fakes import Rig
+
+ROOT = Path(__file__).resolve().parents[2]
+SYSTEMD = ROOT / "systemd"
+
+
+@pytest.mark.parametrize("name", ["cell.example.toml", "cell.production.toml"])
+def test_config_examples_load_and_validate(name: str) -> None:
+    cfg = load(SYSTEMD / name)
+    s = load_settings(cfg)
+    assert s.supervisor.pressure_ceiling < 127
+    if name == "cell.production.toml":
+        assert cfg.bus.user and cfg.bus.password and cfg.bus.zenoh_config
+        assert s.supervisor.refuse_out_of_distribution
+
+
+def acl_files(tmp: Path) -> Path:
+    users = tmp / "users.txt"
+    shutil.copy(SYSTEMD / "zenoh-users.example.txt", users)
+    text = (SYSTEMD / "zenoh-cell.json5").read_text()
+    assert "/etc/cellctl/zenoh-users.txt" in text
+    conf = tmp / "zenoh-cell.json5"
+    conf.write_text(text.replace("/etc/cellctl/zenoh-users.txt", str(users)))
+    return conf
+
+
+async def test_production_acl_only_operators_command_the_cell(tmp_path: Path) -> None:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    sup_bus = BusConfig(listen=[ep], user="supervisor", password="change-me",
+                        zenoh_config=str(acl_files(tmp_path)))
+    rig = Rig("acl1")
+    with open_session(sup_bus) as s:
+        async with Supervisor(rig.config, s, rig.policy, clock=FakeClock(),
+                              **rig.kwargs()) as sup:
+            rig.presence.all()
+            server = CommandServer(s, sup)
+
+            def as_user(user: str, verb: str, password: str = "change-me") -> object:
+                bus = BusConfig(connect=[ep], user=user, password=password)
+                with open_session(bus) as o:
+                    import time
+
+                    time.sleep(0.4)  # let the declarations reach this session
+                    if verb.startswith("put:"):
+                        put_command(o, "acl1", verb[4:], sender=user)
+                        time.sleep(0.3)
+                        return None
+                    return query_command(o, "acl1", verb, sender=user, timeout=1.0)
+
+            reply = await asyncio.to_thread(as_user, "hmi", "status")
+            assert reply.ok  # type: ignore[attr-defined]
+            for user in ("foxglove-bridge", "arm-node"):
+                with pytest.raises(DeviceTimeout):
+                    await asyncio.to_thread(as_user, user, "status")
+            with pytest.raises(DeviceTimeout):  # wrong password: no link at all
+                await asyncio.to_thread(as_user, "hmi", "status", "wrong")
+            rig.gate.hang["move"] = 0
+            await asyncio.to_thread(as_user, "hmi", "put:start")
+            await sup.wait_state("approach", timeout=3)
+            await asyncio.to_thread(as_user, "foxglove-bridge", "put:abort")
+            assert sup.state == "approach"  # a viewer's put is dropped by the ACL
+            await asyncio.to_thread(as_user, "plc-gateway", "put:abort")
+            assert await sup.wait_state("aborted", timeout=3) == "aborted"
+            server.close()
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="no systemd-analyze here")
+def test_units_verify() -> None:
+    p = subprocess.run([str(ROOT / ".ci" / "verify-units")], capture_output=True, text=True,
+                       timeout=60)
+    assert p.returncode == 0, p.stderr + p.stdout
+    assert "3 units verified" in p.stdout
