@@ -463,3 +463,63 @@ def config_metadata(cfg: Any) -> dict[str, str]:
     if isinstance(data, dict) and "bus" in data and isinstance(data["bus"], dict):
         data["bus"] = {**data["bus"], "password": "***" if data["bus"].get("password") else None}
     return {"config": json.dumps(data, default=default, sort_keys=True)}
+
+
+def foxglove_layout() -> str:
+    """The Foxglove layout for a cell recording (docs/foxglove-layout.json is this, written by
+    ``python -m cellctl.recorder layout``): images, 3-D scene, tactile and state plots, the
+    state timeline, cycle summaries, commands and logs."""
+    import foxglove.layouts as fl
+
+    def item(content: Any, proportion: float = 1.0) -> Any:
+        return fl.SplitItem(proportion=proportion, content=content)
+
+    def plot(title: str, paths: list[str]) -> Any:
+        return fl.PlotPanel(title=title, config=fl.PlotConfig(
+            paths=[fl.PlotSeries(value=p) for p in paths], show_legend=True))
+
+    depth = fl.ImagePanel(title="depth (mm)", config=fl.ImageConfig(
+        image_mode=fl.ImageModeConfig(image_topic="/camera/depth",
+                                      image_schema_name="foxglove.RawImage")))
+    color = fl.ImagePanel(title="colour", config=fl.ImageConfig(
+        image_mode=fl.ImageModeConfig(image_topic="/camera/color",
+                                      image_schema_name="foxglove.CompressedImage")))
+    scene = fl.ThreeDeePanel(title="cell (base frame, m)", config=fl.ThreeDeeConfig(
+        fixed_frame="base", follow_tf="base", topics={
+            "/scene": fl.BaseRendererSceneUpdateTopicSettings(visible=True),
+            "/gripper/predicted": fl.BaseRendererPoseTopicSettings(visible=True),
+            "/gripper/actual": fl.BaseRendererPoseTopicSettings(visible=True)}))
+    states = fl.StateTransitionsPanel(title="state", config=fl.StateTransitionsConfig(
+        paths=[fl.StateTransitionsSeries(value="/cell/transition.target", label="state"),
+               fl.StateTransitionsSeries(value="/cell/cycle.outcome", label="outcome")]))
+    tactile = plot("significant pressure (counts)", [f"/hand/tactile.spt[{k}]"
+                                                     for k in range(3)])
+    flex = plot("finger flex (rad)", [f"/hand/tactile.flex[{k}]" for k in range(3)])
+    state = plot("state: object size (mm)", ["/cell/state.h_a", "/cell/state.l_a",
+                                             "/cell/state.w_a", "/cell/state.score"])
+    action = plot("action: thresholds (counts)", ["/cell/action.spt_1", "/cell/action.spt_2",
+                                                  "/cell/action.spt_3"])
+    cycle = fl.RawMessagesPanel(title="cycle summary", config=fl.RawMessagesConfig(
+        topic_path="/cell/cycle"))
+    command = fl.RawMessagesPanel(title="operator commands", config=fl.RawMessagesConfig(
+        topic_path="/ctl/command"))
+    logs = fl.LogPanel(title="log", config=fl.LogConfig(topic_to_render="/log"))
+    layout = fl.Layout(content=fl.SplitContainer(direction="column", items=[
+        item(fl.SplitContainer(direction="row", items=[
+            item(depth), item(color), item(scene, 1.5)]), 1.2),
+        item(fl.SplitContainer(direction="row", items=[
+            item(tactile), item(flex), item(state), item(action)])),
+        item(states, 0.5),
+        item(fl.SplitContainer(direction="row", items=[
+            item(cycle), item(command), item(logs, 1.5)])),
+    ]))
+    return json.dumps(json.loads(layout.to_json()), indent=2) + "\n"
+
+
+if __name__ == "__main__":
+    import sys
+
+    if sys.argv[1:] == ["layout"]:
+        sys.stdout.write(foxglove_layout())
+    else:
+        sys.exit("usage: python -m cellctl.recorder layout > docs/foxglove-layout.json")

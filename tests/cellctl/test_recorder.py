@@ -181,3 +181,15 @@ def test_cli_logs_recover_and_summary(tmp_path: Path, capsys: pytest.CaptureFixt
     assert s["phases"]["lift"]["n"] == 3
     assert cli_main(["logs", "summary", str(tmp_path / "missing.mcap")]) == 2
     assert "no recording" in capsys.readouterr().err
+
+
+def test_shipped_foxglove_layout_matches_the_recorded_topics() -> None:
+    import re
+
+    from cellctl.recorder import foxglove_layout
+
+    shipped = (ROOT / "docs" / "foxglove-layout.json").read_text()
+    assert shipped == foxglove_layout(), "regenerate: python -m cellctl.recorder layout"
+    used = set(re.findall(r'"(/[a-z_/]+)', shipped))
+    assert used and used <= set(TOPICS), used - set(TOPICS)
+    assert {"/camera/depth", "/hand/tactile", "/cell/cycle", "/ctl/command", "/scene"} <= used
