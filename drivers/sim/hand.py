@@ -1,0 +1,176 @@
+"""ReFlex-like hand: finger geometry (where the 27 TakkTile sensors are) and joint motion.
+
+Fingers 1 and 2 (index 0, 1) sit on one side of the palm and rotate by the preshape angle about
+the approach axis; finger 3 (index 2) is the fixed thumb opposite them. Each finger is modelled
+as one rigid link pivoting at its knuckle (flex 0 = open, slightly splayed outward; flex grows
+as it closes), with 5 proximal sensors at 17–49 mm and 4 distal at 88–112 mm from the knuckle.
+
+Joint motion is event-driven: a command fixes (time, flex, velocity or target); the flex at a
+later time is computed from it, and a finger stops advancing where its contact force reaches the
+motor's stall force (found by bisection on the force the world computes) — no stepping loop.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+N_FINGERS = 3
+N_SENSORS = 9
+FLEX_MIN = 0.0
+FLEX_MAX = 2.8  # rad, ReFlex flex travel
+PRESHAPE_MAX = 1.6  # rad
+
+
+@dataclass(frozen=True)
+class HandGeometry:
+    # palm centre → each knuckle along the closing axis, mm (ReFlex palm ≈ 90 mm across)
+    knuckle_offset: float = 45.0
+    # fingers 1 and 2 sit this far either side of the closing axis, mm
+    finger_spread: float = 25.0
+    # knuckle → fingertip, mm
+    finger_length: float = 120.0
+    # outward tilt of an open finger, rad (flex 0 is splayed wide open, flex = splay points
+    # straight down): lets the open hand reach around a wide, flat head
+    splay: float = 1.2
+    # sensor distances from the knuckle, mm: 5 proximal, 4 distal (ReFlex TakkTile layout)
+    sensors: tuple[float, ...] = (17.0, 25.0, 33.0, 41.0, 49.0, 88.0, 96.0, 104.0, 112.0)
+
+    def closing_dirs(self, rot: Array, preshape: float) -> Array:
+        """(3, 3) horizontal closing direction of each finger in the base frame."""
+        d2, d3 = rot[:, 0], rot[:, 1]
+        c, s = np.cos(preshape), np.sin(preshape)
+        return np.stack([-c * d2 - s * d3, -c * d2 + s * d3, d2])
+
+    def knuckles(self, pos: Array, rot: Array) -> Array:
+        d2, d3 = rot[:, 0], rot[:, 1]
+        a, w = self.knuckle_offset, self.finger_spread
+        return np.stack([pos + a * d2 + w * d3, pos + a * d2 - w * d3, pos - a * d2])
+
+    def finger_dirs(self, rot: Array, flex: Array, preshape: float) -> Array:
+        """(3, 3) unit direction knuckle → tip for each finger."""
+        d1 = rot[:, 2]
+        cl = self.closing_dirs(rot, preshape)
+        ang = self.splay - np.asarray(flex, float)  # > 0 leans outward, < 0 inward
+        return np.cos(ang)[:, None] * d1[None, :] - np.sin(ang)[:, None] * cl
+
+    def sensor_points(self, pos: Array, rot: Array, flex: Array, preshape: float) -> Array:
+        """(3, 9, 3) base-frame positions of the sensors."""
+        k = self.knuckles(pos, rot)
+        d = self.finger_dirs(rot, flex, preshape)
+        r = np.asarray(self.sensors, float)
+        return k[:, None, :] + r[None, :, None] * d[:, None, :]
+
+    def tips(self, pos: Array, rot: Array, flex: Array, preshape: float) -> Array:
+        return self.knuckles(pos, rot) + self.finger_length * self.finger_dirs(rot, flex,
+                                                                                preshape)
+
+    def finger_points(self, finger: int, pos: Array, rot: Array, flex: float,
+                      preshape: float) -> Array:
+        """(9, 3) sensor positions of one finger at a given flex."""
+        fl = np.zeros(N_FINGERS)
+        fl[finger] = flex
+        return self.sensor_points(pos, rot, fl, preshape)[finger]
+
+
+@dataclass
+class _Joint:
+    t0: float = 0.0
+    q0: float = 0.0
+    velocity: float = 0.0  # rad/s; used when target is None
+    target: float | None = None
+    speed: float = 0.0  # rad/s toward target
+    lo: float = FLEX_MIN
+    hi: float = FLEX_MAX
+
+    def free(self, t: float) -> float:
+        dt = max(0.0, t - self.t0)
+        if self.target is None:
+            q = self.q0 + self.velocity * dt
+        else:
+            step = self.speed * dt
+            q = self.q0 + float(np.clip(self.target - self.q0, -step, step))
+        return float(np.clip(q, self.lo, self.hi))
+
+    def closing(self, t: float) -> bool:
+        if self.target is None:
+            return self.velocity > 0 and self.free(t) < self.hi
+        return self.free(t) < self.target - 1e-9
+
+
+# force(finger, flex, t) → summed contact force of that finger, N
+ForceFn = Callable[[int, float, float], float]
+
+
+@dataclass
+class HandJoints:
+    stall_force: float = 30.0
+    position_speed: float = 2.0  # rad/s for position targets (ReFlex default-ish)
+    flex: list[_Joint] = field(default_factory=lambda: [_Joint() for _ in range(N_FINGERS)])
+    pre: _Joint = field(default_factory=lambda: _Joint(lo=0.0, hi=PRESHAPE_MAX))
+    generation: int = 0  # bumped on every command (invalidates cached contact states)
+
+    def flex_at(self, t: float, force: ForceFn) -> tuple[Array, Array]:
+        """Flex of each finger at ``t`` and whether it is stalled against the body."""
+        out = np.zeros(N_FINGERS)
+        stalled = np.zeros(N_FINGERS, bool)
+        for k, j in enumerate(self.flex):
+            q = j.free(t)
+            if q > j.q0 + 1e-9 and force(k, q, t) >= self.stall_force:
+                lo, hi = j.q0, q
+                if force(k, lo, t) >= self.stall_force:
+                    q = lo
+                else:
+                    for _ in range(22):  # 2.8 rad / 2²² ≈ 1e-6 rad
+                        mid = 0.5 * (lo + hi)
+                        if force(k, mid, t) >= self.stall_force:
+                            hi = mid
+                        else:
+                            lo = mid
+                    q = lo
+                stalled[k] = True
+            out[k] = q
+        return out, stalled
+
+    def preshape_at(self, t: float) -> float:
+        return self.pre.free(t)
+
+    def rebase(self, t: float, force: ForceFn) -> None:
+        """Make ``t`` the new reference of every joint (keeps the motion, drops history)."""
+        q, _ = self.flex_at(t, force)
+        self.generation += 1
+        for k, j in enumerate(self.flex):
+            j.t0, j.q0 = t, float(q[k])
+        self.pre.q0, self.pre.t0 = self.pre.free(t), t
+
+    def set_velocity(self, t: float, v: Array, force: ForceFn) -> None:
+        self.rebase(t, force)
+        for k, j in enumerate(self.flex):
+            j.velocity, j.target = float(v[k]), None
+
+    def set_position(self, t: float, flex: Array, preshape: float, force: ForceFn,
+                     speed: float | None = None) -> None:
+        self.rebase(t, force)
+        sp = self.position_speed if speed is None else speed
+        for k, j in enumerate(self.flex):
+            j.target, j.speed, j.velocity = float(np.clip(flex[k], FLEX_MIN, FLEX_MAX)), sp, 0.0
+        self.pre.target = float(np.clip(preshape, 0.0, PRESHAPE_MAX))
+        self.pre.speed = sp
+
+    def stop(self, t: float, force: ForceFn) -> None:
+        self.set_velocity(t, np.zeros(N_FINGERS), force)
+        self.pre.target, self.pre.velocity = None, 0.0
+
+    def reset(self, t: float) -> None:
+        self.generation += 1
+        for j in self.flex:
+            j.t0, j.q0, j.velocity, j.target = t, 0.0, 0.0, None
+        self.pre.t0, self.pre.q0, self.pre.velocity, self.pre.target = t, 0.0, 0.0, None
+
+    def closing(self, t: float) -> bool:
+        return any(j.closing(t) for j in self.flex)

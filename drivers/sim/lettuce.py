@@ -1,0 +1,191 @@
+"""One lettuce head: shape, compliance, mass (see the model notes in drivers/sim/world.py).
+
+Local frame of a head: ``u`` along the major axis (root end at +u), ``v`` across, ``z`` up
+from the table. With ``s = u/A``, ``t = v/(B·(1 − n·s))`` and ``ζ = z/(C·(1 + r·s))`` the body
+is ``sqrt(s² + t² + ζ²) ≤ 1 + β(φ)`` (φ the outline angle, β small lumps): ellipse-like
+footprint, elliptic cross-sections, the root end (s = +1) narrower by ``n`` and taller by
+``r`` than the spread leaf end. Stiffness (raw counts per mm of penetration) rises from the
+leaf end to the root end.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from drivers.sim.config import LettuceRanges
+
+Array = NDArray[np.float64]
+_LUMP_ORDERS = (2, 3, 5)
+
+
+@dataclass(frozen=True)
+class Lettuce:
+    index: int
+    length: float  # mm, along the major axis
+    width: float  # mm, widest footprint extent across it
+    height: float  # mm, highest point above the table
+    a: float  # mm, half-length (A)
+    b: float  # mm, width scale (B)
+    c: float  # mm, height scale (C)
+    narrowing: float  # n: root end narrower
+    rise: float  # r: root end taller
+    lump_amp: tuple[float, ...]  # β amplitudes per order in _LUMP_ORDERS
+    lump_phase: tuple[float, ...]
+    root_stiffness: float  # counts/mm at s = +1
+    leaf_stiffness: float  # counts/mm at s = -1
+    damage_limit: float  # raw counts on any one sensor
+    density: float  # kg/m³
+    volume: float  # m³
+    mass: float  # kg
+    com_u: float  # mm, centre of mass along u (toward the root: > 0)
+
+    # ------------------------------------------------------------------ construction
+
+    @classmethod
+    def sample(cls, index: int, ranges: LettuceRanges, rng: np.random.Generator) -> Lettuce:
+        def u(r: tuple[float, float]) -> float:
+            return float(rng.uniform(r[0], r[1]))
+
+        length = u(ranges.length)
+        width = length * u(ranges.width_ratio)
+        height = u(ranges.height)
+        n = u(ranges.root_narrowing)
+        r = u(ranges.root_rise)
+        amp = tuple(float(x) for x in rng.uniform(0.2, 1.0, len(_LUMP_ORDERS))
+                    * ranges.lumpiness / len(_LUMP_ORDERS) * 1.5)
+        phase = tuple(float(x) for x in rng.uniform(0, 2 * np.pi, len(_LUMP_ORDERS)))
+        k_root = u(ranges.root_stiffness)
+        k_leaf = min(u(ranges.leaf_stiffness), 0.8 * k_root)
+        damage = u(ranges.damage_limit)
+        density = u(ranges.density)
+        # Normalise B and C so the widest footprint is `width` and the top is `height`.
+        s = np.linspace(-1, 1, 401)
+        bw = np.max((1 - n * s) * np.sqrt(1 - s**2))
+        ch = np.max((1 + r * s) * np.sqrt(1 - s**2))
+        a = length / 2
+        b = width / 2 / bw
+        c = height / ch
+        proto = cls(index, length, width, height, a, b, c, n, r, amp, phase, k_root, k_leaf,
+                    damage, density, 0.0, 0.0, 0.0)
+        vol, com = proto._integrate()
+        return cls(index, length, width, height, a, b, c, n, r, amp, phase, k_root, k_leaf,
+                   damage, density, vol, density * vol, com)
+
+    def _integrate(self) -> tuple[float, float]:
+        u = np.linspace(-self.a * 1.2, self.a * 1.2, 161)
+        v = np.linspace(-self.b * 1.2, self.b * 1.2, 121)
+        uu, vv = np.meshgrid(u, v)
+        h = self.height_local(uu, vv)
+        da = (u[1] - u[0]) * (v[1] - v[0])
+        vol_mm3 = float(h.sum() * da)  # mm³ (mass below uses the mean density)
+        # The core and stem make the root end denser than the leaves: centre of mass toward it.
+        wgt = h * (1.0 + 1.5 * self.root_share(uu) ** 2)
+        com = float((wgt * uu).sum() / max(wgt.sum(), 1e-9))
+        return vol_mm3 * 1e-9, com
+
+    # ------------------------------------------------------------------ shape
+
+    def _lump(self, s: Array, t: Array) -> Array:
+        phi = np.arctan2(t, s)
+        beta = np.zeros_like(phi)
+        for m, amp, ph in zip(_LUMP_ORDERS, self.lump_amp, self.lump_phase, strict=True):
+            beta += amp * np.cos(m * phi + ph)
+        return beta
+
+    def _st(self, u: Array, v: Array) -> tuple[Array, Array, Array, Array]:
+        s = np.asarray(u, float) / self.a
+        sc = np.clip(s, -1.2, 1.2)
+        gw = 1 - self.narrowing * sc
+        gh = 1 + self.rise * sc
+        t = np.asarray(v, float) / (self.b * gw)
+        return s, t, gw, gh
+
+    def height_local(self, u: Array, v: Array) -> Array:
+        """Top surface above the table at local (u, v), mm; 0 outside the footprint."""
+        s, t, _, gh = self._st(u, v)
+        rr = (1 + self._lump(s, t)) ** 2 - s**2 - t**2
+        return np.where(rr > 0, self.c * gh * np.sqrt(np.maximum(rr, 0.0)), 0.0)
+
+    def signed_depth_local(self, q: Array) -> tuple[Array, Array]:
+        """Like :meth:`penetration_local` but negative outside (distance to the surface along
+        the same ray), so a small rigid shift of the body can be applied linearly."""
+        q = np.asarray(q, float)
+        s, t, gw, gh = self._st(q[..., 0], q[..., 1])
+        zeta = np.maximum(q[..., 2], 0.0) / (self.c * gh)
+        rho = np.sqrt(s**2 + t**2 + zeta**2)
+        big_r = 1 + self._lump(s, t)
+        dist = np.linalg.norm(q, axis=-1)
+        depth = dist * (big_r / np.maximum(rho, 1e-6) - 1)
+        depth = np.where(q[..., 2] >= 0, depth, np.minimum(depth, q[..., 2]))
+        n = np.stack([s / self.a, t / (self.b * gw), zeta / (self.c * gh)], axis=-1)
+        n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+        return depth, n
+
+    def penetration_local(self, q: Array) -> tuple[Array, Array]:
+        """Points (..., 3) in the local frame → (penetration depth mm ≥ 0, outward normal).
+
+        Depth is measured along the ray from the base centre (exact for an ellipsoid scaled
+        uniformly, close enough here); the normal is the gradient of the shape function."""
+        q = np.asarray(q, float)
+        s, t, gw, gh = self._st(q[..., 0], q[..., 1])
+        zeta = q[..., 2] / (self.c * gh)
+        rho = np.sqrt(s**2 + t**2 + zeta**2)
+        big_r = 1 + self._lump(s, t)
+        above = q[..., 2] >= 0
+        inside = above & (rho < big_r)
+        dist = np.linalg.norm(q, axis=-1)
+        depth = np.where(inside, dist * (big_r / np.maximum(rho, 1e-6) - 1), 0.0)
+        n = np.stack([s / self.a, t / (self.b * gw), zeta / (self.c * gh)], axis=-1)
+        n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+        return depth, n
+
+    def stiffness_at(self, u: Array) -> Array:
+        """Counts per mm of penetration along the major axis: soft leaves → stiff root."""
+        w = ((np.clip(np.asarray(u, float) / self.a, -1, 1) + 1) / 2) ** 1.5
+        return self.leaf_stiffness + (self.root_stiffness - self.leaf_stiffness) * w
+
+    def root_share(self, u: Array) -> Array:
+        """0 at the leaf tip, 1 at the root tip (for friction and the like)."""
+        return (np.clip(np.asarray(u, float) / self.a, -1, 1) + 1) / 2
+
+    def half_width_at(self, u: float) -> float:
+        """Half the footprint width at ``u`` (smooth shape, lumps ignored), mm."""
+        s = float(np.clip(u / self.a, -1, 1))
+        return float(self.b * (1 - self.narrowing * s) * np.sqrt(max(0.0, 1 - s**2)))
+
+    def top_at(self, u: float) -> float:
+        """Height of the spine (v = 0) at ``u``, mm."""
+        return float(self.height_local(np.array([u]), np.array([0.0]))[0])
+
+
+@dataclass
+class LettucePose:
+    x: float  # mm, base frame, centre of the footprint (u = v = 0)
+    y: float
+    yaw: float  # rad, direction of +u (toward the root) in the table plane
+    z: float = 0.0  # mm, height of the body's base (0 = lying on the table)
+
+    def to_local(self, p: Array) -> Array:
+        p = np.asarray(p, float)
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        dx = p[..., 0] - self.x
+        dy = p[..., 1] - self.y
+        return np.stack([c * dx + s * dy, -s * dx + c * dy, p[..., 2] - self.z], axis=-1)
+
+    def dir_to_base(self, n: Array) -> Array:
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        return np.stack([c * n[..., 0] - s * n[..., 1], s * n[..., 0] + c * n[..., 1],
+                         n[..., 2]], axis=-1)
+
+    def point_to_base(self, u: float, v: float = 0.0) -> Array:
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        return np.array([self.x + c * u - s * v, self.y + s * u + c * v, self.z])
+
+
+def make_batch(n: int, seed: int, ranges: LettuceRanges) -> list[Lettuce]:
+    """``n`` distinct heads from one seed (the same batch every run)."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x1E77]))
+    return [Lettuce.sample(i, ranges, rng) for i in range(n)]

@@ -1,0 +1,166 @@
+"""Depth and colour rendering of the sim scene through the same CameraModel the features use.
+
+Depth: per pixel ray cast onto the table plane (z = 0) and the heads' height fields (fixed-point
+iteration along the ray, restricted to each head's pixel box), the gripper as a flat-topped
+disc when it is over the table; then Kinect artefacts from :class:`DepthNoise`. Colour: the
+same geometry seen by a co-located colour camera (Kinect v2 colour intrinsics at half size), a
+green head on a grey table, JPEG-encoded.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from drivers.sim.depth_noise import DepthNoise
+from drivers.sim.lettuce import Lettuce, LettucePose
+from policies.camera import CameraModel
+
+Array = NDArray[np.float64]
+
+GRIPPER_RADIUS = 60.0  # mm, footprint of palm + wrist seen from above
+GRIPPER_TOP = 140.0  # mm above the TCP: the wrist flange the camera sees
+
+
+@dataclass
+class SceneView:
+    lettuces: list[tuple[Lettuce, LettucePose]]
+    gripper: tuple[Array, Array] | None  # (TCP position, rotation) when drawn
+
+
+class _Rays:
+    def __init__(self, cam: CameraModel) -> None:
+        self.cam = cam
+        u, v = np.meshgrid(np.arange(cam.width, dtype=float), np.arange(cam.height, dtype=float))
+        d_cam = cam.pixel_to_camera(u, v, np.ones_like(u))
+        r = cam.base_from_camera[:3, :3]
+        self.d = np.asarray(d_cam @ r.T)  # base-frame direction per unit of camera z
+        self.c = cam.base_from_camera[:3, 3].copy()
+        dz = self.d[..., 2]
+        if np.any(dz >= 0):
+            raise ValueError("camera must look down at the table for the sim renderer")
+        self.t_table = (0.0 - self.c[2]) / dz  # camera z of the table at each pixel
+
+    def box(self, pts_base: Array) -> tuple[slice, slice] | None:
+        p = self.cam.base_to_camera(pts_base)
+        if np.any(p[:, 2] <= 1.0):
+            return slice(0, self.cam.height), slice(0, self.cam.width)
+        u, v = self.cam.project(p)
+        u0, u1 = int(np.floor(u.min())) - 2, int(np.ceil(u.max())) + 3
+        v0, v1 = int(np.floor(v.min())) - 2, int(np.ceil(v.max())) + 3
+        u0, v0 = max(u0, 0), max(v0, 0)
+        u1, v1 = min(u1, self.cam.width), min(v1, self.cam.height)
+        if u0 >= u1 or v0 >= v1:
+            return None
+        return slice(v0, v1), slice(u0, u1)
+
+
+def _cast_lettuce(rays: _Rays, lettuce: Lettuce, pose: LettucePose, depth: Array
+                  ) -> tuple[tuple[slice, slice], Array, Array, Array] | None:
+    """Write the head into ``depth``; return (pixel box, pixels it won, height share, u)."""
+    a = lettuce.a * 1.25
+    b = lettuce.b * (1 + lettuce.narrowing) * 1.25
+    top = pose.z + lettuce.height * 1.15
+    corners = np.array([[su * a, sv * b] for su in (-1, 1) for sv in (-1, 1)])
+    c, s = np.cos(pose.yaw), np.sin(pose.yaw)
+    xy = corners @ np.array([[c, s], [-s, c]]) + [pose.x, pose.y]
+    pts = np.array([[x, y, z] for x, y in xy for z in (pose.z, top)])
+    box = rays.box(pts)
+    if box is None:
+        return None
+    d = rays.d[box]
+    cz, dz = rays.c[2], d[..., 2]
+    t = (pose.z - cz) / dz  # start where the ray meets the head's base plane
+    h = np.zeros_like(t)
+    q = np.zeros((*t.shape, 3))
+    # Fixed-point iteration t ← depth of the height field where the ray currently is; it
+    # converges on the smooth top and settles within a pixel or two at the steep rim.
+    for _ in range(5):
+        q = pose.to_local(rays.c + t[..., None] * d)
+        h = lettuce.height_local(q[..., 0], q[..., 1])
+        t = (pose.z + h - cz) / dz
+    hit = h > 0.5
+    sub = depth[box]
+    closer = hit & (t < sub)
+    sub[closer] = t[closer]
+    return box, closer, h / max(lettuce.height, 1.0), q[..., 0]
+
+
+def _cast_gripper(rays: _Rays, pos: Array, depth: Array
+                  ) -> tuple[tuple[slice, slice], Array] | None:
+    z_top = pos[2] + GRIPPER_TOP
+    ang = np.linspace(0, 2 * np.pi, 9)[:-1]
+    ring = np.stack([pos[0] + GRIPPER_RADIUS * np.cos(ang),
+                     pos[1] + GRIPPER_RADIUS * np.sin(ang), np.full(8, z_top)], axis=1)
+    box = rays.box(ring)
+    if box is None or z_top >= rays.c[2] - 1.0:
+        return None
+    d = rays.d[box]
+    t = (z_top - rays.c[2]) / d[..., 2]
+    p = rays.c + t[..., None] * d
+    inside = np.hypot(p[..., 0] - pos[0], p[..., 1] - pos[1]) <= GRIPPER_RADIUS
+    sub = depth[box]
+    closer = inside & (t < sub)
+    sub[closer] = t[closer]
+    return box, closer
+
+
+class Renderer:
+    def __init__(self, camera: CameraModel, noise: DepthNoise,
+                 color_size: tuple[int, int] = (960, 540), jpeg_quality: int = 80,
+                 texture_seed: int = 0) -> None:
+        self.camera = camera
+        self.noise = noise
+        self.rays = _Rays(camera)
+        w, h = color_size
+        # Kinect v2 colour: fx ≈ 1081 px at 1920×1080 → scaled to the configured size.
+        f = 1081.37 * w / 1920.0
+        self.color_camera = CameraModel(width=w, height=h, fx=f, fy=f, cx=w / 2, cy=h / 2,
+                                        base_from_camera=camera.base_from_camera.copy())
+        self.color_rays = _Rays(self.color_camera)
+        self.jpeg_quality = jpeg_quality
+        rng = np.random.default_rng(texture_seed)
+        # A fixed table texture (the same table every frame, as in a real cell).
+        tex = rng.normal(0.0, 6.0, (h // 4 + 1, w // 4 + 1)).astype(np.float32)
+        grey = np.clip(128.0 + cv2.resize(tex, (w, h), interpolation=cv2.INTER_LINEAR), 0, 255)
+        self._table = np.repeat(grey.astype(np.uint8)[..., None], 3, axis=2)
+        self._leaf_tex = rng.normal(0.0, 12.0, (h, w)).astype(np.float32)
+
+    def ideal_depth(self, view: SceneView) -> Array:
+        """Noise-free depth (float mm along the optical axis)."""
+        depth = self.rays.t_table.copy()
+        for lettuce, pose in view.lettuces:
+            _cast_lettuce(self.rays, lettuce, pose, depth)
+        if view.gripper is not None:
+            _cast_gripper(self.rays, view.gripper[0], depth)
+        return depth
+
+    def depth(self, view: SceneView, rng: np.random.Generator) -> NDArray[np.uint16]:
+        return self.noise.apply(self.ideal_depth(view), rng)
+
+    def color_jpeg(self, view: SceneView) -> NDArray[np.uint8]:
+        cam = self.color_rays
+        depth = cam.t_table.copy()
+        img = self._table.copy()
+        for lettuce, pose in view.lettuces:
+            hit = _cast_lettuce(cam, lettuce, pose, depth)
+            if hit is None:
+                continue
+            box, won, shade, u = hit
+            root = lettuce.root_share(u)[won]
+            lum = (0.55 + 0.45 * shade[won]) + self._leaf_tex[box][won] / 255.0
+            # BGR: dark green leaves → pale yellow-green root
+            bgr = np.stack([(40 + 60 * root) * lum, (150 + 50 * root) * lum,
+                            (60 + 90 * root) * lum], axis=1)
+            img[box][won] = np.clip(bgr, 0, 255).astype(np.uint8)
+        if view.gripper is not None:
+            g = _cast_gripper(cam, view.gripper[0], depth)
+            if g is not None:
+                img[g[0]][g[1]] = 55
+        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+        if not ok:  # pragma: no cover - cv2 only fails on an empty image
+            raise RuntimeError("JPEG encoding failed")
+        return np.asarray(buf, np.uint8).reshape(-1)

@@ -1,0 +1,595 @@
+"""The simulated cell: one world model the three sim backends share, so what the camera sees,
+what the tactile sensors feel and whether the lift holds come from the same lettuce.
+
+Units: base frame, mm, rad, s (of the shared clock), kg, N, raw tactile counts. Table z = 0.
+
+Model
+-----
+- **Lettuce** (``lettuce.py``): length 170–320 mm, width 0.45–0.75 of it, height 70–150 mm; a
+  height field over an ellipse-like footprint with elliptic cross-sections, the root end (+u,
+  the direction ``truth.theta`` points) narrower by 25–45 % and taller by 25–50 % than the leaf
+  end, small random lumps. Stiffness in raw counts per mm of penetration rises from the leaf end
+  (0.7–1.2) to the root (2.4–3.6); damage limit 70–95 counts on any one sensor; mass from the
+  integrated volume × bulk density 160–240 kg/m³ (≈0.1–1.5 kg), centre of mass toward the root.
+  A batch of distinct heads per seed (teach: 20, test: 14, separate seeds, as in the paper).
+- **Camera** (``render.py``): rays of ``policies.camera.CameraModel`` (Kinect v2 depth
+  intrinsics, 512×424, mounted 1100 mm above the table) cast onto the table and the height
+  field; the gripper drawn as a disc when over the table; ``DepthNoise`` adds range-dependent
+  noise, dropouts, holes and flying pixels. The reference image is the empty table with its own
+  noise. Colour: 960×540 JPEG from a co-located camera with Kinect v2 colour intrinsics.
+- **Arm** (``arm.py``): straight-line moves at ≤ 1000 mm/s and ≤ 2 rad/s, workspace limits,
+  protective stop on a limit or where the TCP/fingertips would pass below the table.
+- **Hand** (``hand.py``): three rigid fingers (9 sensors each at the ReFlex positions), flex at a
+  commanded velocity or toward a target; each sensor's pressure is stiffness(u) × its
+  penetration into the body; raw counts = offset (σ 1.5) + noise (σ 0.7) + pressure, clipped at
+  127; a finger stops advancing where its contact force (0.08 N per count) reaches a 60 N stall,
+  so pressure keeps rising while a close lasts. One sample per 25 ms tick (ReFlex: 40 Hz).
+- **Outcome**: when the arm is commanded up while the fingers touch the head, the grip is
+  judged: friction capacity = 2·μ·min(squeeze of thumb, squeeze of fingers 1+2) (squeeze = force
+  along the closing axis; μ from 0.35 at the leaves to 0.9 at the root) against the weight ×
+  1.2 × (1 + lever/(80 mm + 2·contact spread)), lever = distance of the grasp from the
+  centre of mass. Enough → the
+  head moves rigidly with the gripper ("held"); else it slips (stays, nudged). Any sensor above
+  the damage limit bruises it. Opening the hand releases it: "placed" within 150 mm of the
+  place point, else "dropped" where it is; the camera then renders it there.
+
+Realism anchors: Kinect v2 depth error of a few mm near 1 m growing with range, zeros where
+invalid, flying pixels on edges; ReFlex 40 Hz hand_state, 9 TakkTile per finger at 17–49 mm and
+88–112 mm, offsets around 0, saturation at 127; Denso VS-087 reach ~905 mm.
+
+Time: everything is a function of time on the shared clock (trajectories, joint commands);
+nothing steps. Methods take ``t`` (default ``clock.now()``), so a test can drive the world with
+explicit times or through the backends with a FakeClock. Same seed + same calls → same frames
+and tactile streams (noise is keyed by frame number and tactile tick).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cellctl.clock import Clock, WallClock
+from cellctl.errors import ConfigError
+from drivers.messages import ArmState, DepthFrame, TactileSample
+from drivers.sim.arm import ArmModel, Motion
+from drivers.sim.config import WorldConfig
+from drivers.sim.hand import N_FINGERS, N_SENSORS, HandGeometry, HandJoints
+from drivers.sim.lettuce import Lettuce, LettucePose, make_batch
+from drivers.sim.render import Renderer, SceneView
+from policies.camera import CameraModel
+
+Array = NDArray[np.float64]
+G = 9.81  # m/s²
+STATES = ("none", "on_table", "held", "placed", "dropped")
+
+
+@dataclass
+class Faults:
+    """Seams for the fault-injection harness (set them, the sim backends honour them)."""
+
+    # (finger, sensor, raw value): that sensor reads this value whatever it touches
+    stuck_sensor: tuple[int, int, float] | None = None
+    # (finger, sensor): that sensor reads the saturation value
+    saturated_sensor: tuple[int, int] | None = None
+    # the camera returns no frame (SimCamera.capture raises DeviceTimeout)
+    no_frame: bool = False
+    # the next arm move ends in a protective stop at once (cleared when it fires)
+    stop_next_move: bool = False
+
+
+@dataclass
+class Truth:
+    """Ground truth of the current scene (for tests, the sim teacher and evaluation)."""
+
+    scene: int
+    batch: str
+    lettuce_index: int
+    centre: Array  # (3,) mm: footprint centre (z = the body's base height)
+    theta: float  # rad: direction of the major axis toward the root end
+    length: float  # mm
+    width: float  # mm
+    height: float  # mm
+    root_stiffness: float  # counts/mm
+    leaf_stiffness: float  # counts/mm
+    mass: float  # kg
+    weight: float  # N
+    damage_limit: float  # raw counts per sensor
+    com: Array  # (3,) mm, centre of mass on the table plane
+    state: str  # on_table | held | placed | dropped
+    bruised: bool
+    slipped: bool
+    peak_pressure: float  # highest true per-sensor pressure so far this scene, counts
+    events: list[tuple[float, str, str]] = field(default_factory=list)
+    lettuce: Lettuce | None = None  # the full shape model
+
+    @property
+    def success(self) -> bool:
+        """Placed at the place point without bruising (the cycle's goal)."""
+        return self.state == "placed" and not self.bruised
+
+    @property
+    def outcome(self) -> str:
+        if self.success:
+            return "success"
+        if self.bruised:
+            return "bruised"
+        if self.state == "on_table" and self.slipped:
+            return "slipped"
+        return self.state
+
+
+@dataclass
+class GripEval:
+    capacity: float  # N friction + support capacity
+    required: float  # N weight × margin × torque factor
+    squeeze: tuple[float, float]  # N: thumb side, finger side
+    mu: float
+    lever: float  # mm
+    holds: bool
+
+
+class World:
+    """One simulated cell (see the module docstring)."""
+
+    def __init__(self, cfg: WorldConfig | None = None, clock: Clock | None = None,
+                 camera: CameraModel | None = None) -> None:
+        self.cfg = cfg or WorldConfig()
+        self.clock: Clock = clock or WallClock()
+        self.camera = camera or CameraModel()
+        self.geometry = HandGeometry()
+        c = self.cfg
+        ss = np.random.SeedSequence([c.seed, 0x5EED])
+        scene_ss, key_ss, off_ss = ss.spawn(3)
+        self._scene_rng = np.random.default_rng(scene_ss)
+        self._key = int(key_ss.generate_state(1)[0])
+        self._offsets = np.random.default_rng(off_ss).normal(
+            0.0, c.tactile.offset_sigma, (N_FINGERS, N_SENSORS))
+        self.batches: dict[str, list[Lettuce]] = {
+            "teach": make_batch(c.n_lettuces, c.batch_seed, c.lettuce),
+            "test": make_batch(c.test_n_lettuces, c.test_batch_seed, c.lettuce),
+        }
+        self.batch_name = c.batch
+        t = self.clock.now()
+        self.arm = ArmModel(c.arm, t)
+        self.joints = HandJoints(stall_force=c.tactile.stall_force)
+        self.joints.reset(t)
+        self.renderer = Renderer(self.camera, c.noise, c.color_size, c.jpeg_quality,
+                                 texture_seed=c.seed)
+        self.faults = Faults()
+        self.scene = 0
+        self.lettuce: Lettuce | None = None
+        self._pose: LettucePose | None = None
+        self._attach: tuple[Array, float] | None = None  # (offset in tool frame, yaw offset)
+        self.state = "none"
+        self.bruised = False
+        self.slipped = False
+        self.peak_pressure = 0.0
+        self.events: list[tuple[float, str, str]] = []
+        self.last_grip: GripEval | None = None
+        self._contact_cache: tuple[Any, Any] | None = None
+        self._frame_seq = 0
+        self._reference: DepthFrame | None = None
+
+    @classmethod
+    def from_options(cls, options: dict[str, Any], clock: Clock | None = None) -> World:
+        """From a ``[sim]`` config table (see drivers.sim.config.WorldConfig)."""
+        opts = dict(options or {})
+        cam = opts.pop("camera", None)
+        camera = CameraModel.from_dict(cam) if cam is not None else None
+        return cls(WorldConfig.from_dict(opts), clock, camera)
+
+    def _t(self, t: float | None) -> float:
+        return self.clock.now() if t is None else float(t)
+
+    @property
+    def period(self) -> float:
+        return self.cfg.tactile.period
+
+    # ------------------------------------------------------------------ scenes
+
+    @property
+    def batch(self) -> list[Lettuce]:
+        return self.batches[self.batch_name]
+
+    def use_batch(self, name: str) -> None:
+        """Draw new scenes from the "teach" or the unseen "test" batch."""
+        if name not in self.batches:
+            raise ConfigError(f"batch must be one of {sorted(self.batches)}, got {name!r}",
+                              field="sim.batch")
+        self.batch_name = name
+
+    def new_scene(self, lettuce_index: int | None = None, t: float | None = None,
+                  pose: LettucePose | None = None) -> Truth:
+        """A head (random from the batch, or ``lettuce_index``) at a random pose in the pick
+        area; arm at home, hand open."""
+        t = self._t(t)
+        rng = self._scene_rng
+        if lettuce_index is None:
+            lettuce_index = int(rng.integers(len(self.batch)))
+        if not 0 <= lettuce_index < len(self.batch):
+            raise ConfigError(f"lettuce_index {lettuce_index} is outside the {self.batch_name} "
+                              f"batch of {len(self.batch)}", field="lettuce_index")
+        lt = self.batch[lettuce_index]
+        x0, x1, y0, y1 = self.cfg.pick_area
+        yaw = float(rng.uniform(-np.pi, np.pi))
+        m = 0.0
+        if self.cfg.footprint_inside:
+            m = min(lt.length / 2, (x1 - x0) / 2 - 1, (y1 - y0) / 2 - 1)
+        x = float(rng.uniform(x0 + m, x1 - m))
+        y = float(rng.uniform(y0 + m, y1 - m))
+        self.lettuce = lt
+        self._pose = pose or LettucePose(x, y, yaw, 0.0)
+        self._attach = None
+        self.state = "on_table"
+        self.bruised = self.slipped = False
+        self.peak_pressure = 0.0
+        self.last_grip = None
+        self.scene += 1
+        self.events = [(t, "scene", f"lettuce {self.batch_name}[{lettuce_index}]")]
+        self.arm.home(t)
+        self.joints.reset(t)
+        return self.truth_at(t)
+
+    def clear_scene(self, t: float | None = None) -> None:
+        """Nothing on the table (e.g. before a reference capture in a real-like flow)."""
+        self.lettuce, self._pose, self._attach, self.state = None, None, None, "none"
+
+    # ------------------------------------------------------------------ poses
+
+    @staticmethod
+    def _tool_yaw(rot: Array) -> float:
+        return float(np.arctan2(rot[1, 0], rot[0, 0]))
+
+    def lettuce_pose(self, t: float | None = None) -> LettucePose | None:
+        t = self._t(t)
+        if self._pose is None:
+            return None
+        if self.state == "held" and self._attach is not None:
+            pos, rot = self.arm.pose_at(t)
+            off, dyaw = self._attach
+            c = pos + rot @ off
+            return LettucePose(float(c[0]), float(c[1]), self._tool_yaw(rot) + dyaw,
+                               float(c[2]))
+        return self._pose
+
+    # ------------------------------------------------------------------ contact physics
+
+    def _finger_state(self, t: float) -> tuple[Array, float]:
+        flex, _ = self.joints.flex_at(t, self._force)
+        return flex, self.joints.preshape_at(t)
+
+    def _penetration(self, pts: Array, t: float) -> tuple[Array, Array, Array]:
+        lp = self.lettuce_pose(t)
+        if lp is None or self.lettuce is None:
+            z = np.zeros(pts.shape[:-1])
+            return z, np.zeros(pts.shape), z
+        q = lp.to_local(pts)
+        depth, n = self.lettuce.penetration_local(q)
+        return depth, lp.dir_to_base(n), q[..., 0]
+
+    def _force(self, finger: int, flex: float, t: float) -> float:
+        """Summed contact force (N) of one finger at a given flex, at time t."""
+        if self.lettuce is None:
+            return 0.0
+        pos, rot = self.arm.pose_at(t)
+        pts = self.geometry.finger_points(finger, pos, rot, flex, self.joints.preshape_at(t))
+        depth, _, u = self._penetration(pts, t)
+        p = self.lettuce.stiffness_at(u) * depth
+        return float(p.sum() * self.cfg.tactile.newton_per_count)
+
+    def true_pressure(self, t: float | None = None) -> tuple[Array, Array, Array]:
+        """(true pressure (3,9) counts before noise/saturation, outward normals, local u)."""
+        c = self._contact(self._t(t))
+        return c[0], c[1], c[2]
+
+    def _contact(self, t: float) -> tuple[Array, Array, Array, Array]:
+        """Pressure, normals, local u of the 27 sensors and the slide (3,) of a head on the
+        table: pushed by the first finger it slides along the closing axis (≤ max_slide)
+        until the fingers' push balances the thumb's, as a real head does."""
+        key = (t, self.scene, self.state, self.arm.seq, self.joints.generation)
+        if self._contact_cache is not None and self._contact_cache[0] == key:
+            return self._contact_cache[1]
+        zero = np.zeros((N_FINGERS, N_SENSORS))
+        lt, lp = self.lettuce, self.lettuce_pose(t)
+        if lt is None or lp is None:
+            out = (zero, np.zeros((N_FINGERS, N_SENSORS, 3)), zero, np.zeros(3))
+        else:
+            pos, rot = self.arm.pose_at(t)
+            flex, pre = self._finger_state(t)
+            pts = self.geometry.sensor_points(pos, rot, flex, pre)
+            q = lp.to_local(pts)
+            d, n_loc = lt.signed_depth_local(q)
+            n = lp.dir_to_base(n_loc)
+            u = q[..., 0]
+            k = lt.stiffness_at(u)
+            slide = np.zeros(3)
+            smax = self.cfg.tactile.max_slide
+            e3 = rot[:, 0].copy()
+            e3[2] = 0.0
+            ne = float(np.linalg.norm(e3))
+            if self.state == "on_table" and smax > 0 and ne > 1e-6 and np.any(d > -smax):
+                e3 /= ne
+                proj = n @ e3
+
+                def net(delta: float) -> float:  # push on the body along e (increasing)
+                    return float((k * np.clip(d + delta * proj, 0.0, None) * proj).sum())
+
+                delta = 0.0
+                if net(0.0) != 0.0:
+                    lo, hi = -smax, smax
+                    if net(lo) >= 0.0:
+                        delta = lo
+                    elif net(hi) <= 0.0:
+                        delta = hi
+                    else:
+                        for _ in range(30):
+                            mid = 0.5 * (lo + hi)
+                            if net(mid) > 0.0:
+                                hi = mid
+                            else:
+                                lo = mid
+                        delta = 0.5 * (lo + hi)
+                d = d + delta * proj
+                slide = delta * e3  # the body moved by δ along e
+            p = k * np.clip(d, 0.0, None)
+            out = (p, n, u, slide)
+        self._contact_cache = (key, out)
+        return out
+    def _update(self, t: float) -> Array:
+        p, _, _ = self.true_pressure(t)
+        mx = float(p.max()) if p.size else 0.0
+        if mx > self.peak_pressure:
+            self.peak_pressure = mx
+        if (self.lettuce is not None and not self.bruised
+                and mx > self.lettuce.damage_limit):
+            self.bruised = True
+            self.events.append((t, "bruised", f"{mx:.0f} counts > limit "
+                                              f"{self.lettuce.damage_limit:.0f}"))
+        return p
+
+    def grip(self, t: float | None = None) -> GripEval:
+        """Would the head come up with the gripper if it were lifted now?"""
+        t = self._t(t)
+        tc = self.cfg.tactile
+        p, n, u = self.true_pressure(t)
+        lt, lp = self.lettuce, self.lettuce_pose(t)
+        if lt is None or lp is None:
+            return GripEval(0.0, 0.0, (0.0, 0.0), 0.0, 0.0, False)
+        pos, rot = self.arm.pose_at(t)
+        d2 = rot[:, 0]
+        force = p * tc.newton_per_count
+        sq = force * np.abs(n @ d2)
+        thumb, fingers = float(sq[2].sum()), float(sq[:2].sum())
+        share = lt.root_share(u)
+        mu_s = tc.friction_leaf + (tc.friction_root - tc.friction_leaf) * share
+        # Friction cone: a contact whose outward normal rises α above the horizontal can lift
+        # at most N·(μ·cos α − sin α) — fingers pressing on the top slopes (α > atan μ) only
+        # push down, those under the bulge (α < 0) cradle. Each side lifts with its own
+        # contacts; the weaker side decides (the squeeze between them is equal and opposite).
+        # Compliance: a finger sunk into the leaves sits in a pocket whose wall faces its
+        # motion, so the effective normal turns toward that motion with depth (embed_depth).
+        flex, pre = self._finger_state(t)
+        # direction the finger's pads move as it flexes: down-and-in while it still leans out,
+        # level when it points straight down, up-and-in once curled past vertical
+        lean = self.geometry.splay - flex
+        push = (np.sin(lean)[:, None] * rot[:, 2][None, :]
+                + np.cos(lean)[:, None] * self.geometry.closing_dirs(rot, pre))
+        depth = p / np.maximum(lt.stiffness_at(u), 1e-9)
+        n_eff = n - (depth / tc.embed_depth)[..., None] * push[:, None, :]
+        n_eff /= np.maximum(np.linalg.norm(n_eff, axis=-1, keepdims=True), 1e-12)
+        nz = np.clip(n_eff[..., 2], -1.0, 1.0)
+        lift = force * np.clip(mu_s * np.sqrt(1.0 - nz**2) - nz, 0.0, None)
+        side_a, side_b = float(lift[2].sum()), float(lift[:2].sum())
+        capacity = 2.0 * min(side_a, side_b)
+        mu = float((mu_s * force).sum() / max(float(force.sum()), 1e-9))
+        tcp = lp.to_local(pos[None, :])[0]
+        lever = float(np.hypot(tcp[0] - lt.com_u, tcp[1]))
+        # Contacts spread along the head (fingers 1 and 2 preshaped apart) resist the tilt.
+        wsum = max(float(force.sum()), 1e-9)
+        u_mean = float((force * u).sum() / wsum)
+        spread = float(np.sqrt((force * (u - u_mean) ** 2).sum() / wsum))
+        required = lt.mass * G * tc.hold_margin * (1.0 + lever / (tc.torque_lever + 2 * spread))
+        return GripEval(capacity, required, (thumb, fingers), mu, lever, capacity >= required)
+
+    # ------------------------------------------------------------------ arm
+
+    def move(self, position: Array, rotation: Array, speed: float,
+             t: float | None = None) -> Motion:
+        """Command a straight-line move at ``t``; returns when it arrives or faults."""
+        t = self._t(t)
+        self._update(t)
+        position = np.asarray(position, float)
+        p_now, _ = self.arm.pose_at(t)
+        if (self.state == "on_table" and not self.arm.fault
+                and position[2] > p_now[2] + 5.0):
+            p, _, _ = self.true_pressure(t)
+            if np.any(p > self.cfg.tactile.contact_threshold):
+                self._judge_lift(t)
+        # freeze the fingers' motion history at the command (their geometry changes now)
+        self.joints.rebase(t, self._force)
+        flex, pre = self._finger_state(t)
+        geo = self.geometry
+
+        def lowest(pos: Array, rot: Array) -> float:
+            return float(min(pos[2], geo.tips(pos, rot, flex, pre)[:, 2].min()))
+
+        force_stop = ""
+        if self.faults.stop_next_move:
+            self.faults.stop_next_move = False
+            force_stop = "injected: protective stop"
+        motion = self.arm.command(t, position, np.asarray(rotation, float), speed, lowest,
+                                  force_stop)
+        if motion.fault and not motion.fault.startswith("arm is in a protective stop"):
+            self.events.append((motion.arrival, "protective_stop", motion.fault))
+        return motion
+
+    def _judge_lift(self, t: float) -> None:
+        g = self.grip(t)
+        self.last_grip = g
+        lp0 = self.lettuce_pose(t)
+        assert lp0 is not None
+        slide = self._contact(t)[3]
+        lp = LettucePose(lp0.x + float(slide[0]), lp0.y + float(slide[1]), lp0.yaw, lp0.z)
+        self._pose = lp
+        if g.holds:
+            pos, rot = self.arm.pose_at(t)
+            centre = np.array([lp.x, lp.y, lp.z])
+            self._attach = (rot.T @ (centre - pos), lp.yaw - self._tool_yaw(rot))
+            self.state = "held"
+            self.events.append((t, "lifted", f"capacity {g.capacity:.1f} N >= "
+                                             f"{g.required:.1f} N"))
+        else:
+            rng = np.random.default_rng([self._key, self.scene, 7])
+            self._pose = LettucePose(lp.x + float(rng.normal(0, 4)), lp.y + float(rng.normal(0, 4)),
+                                     lp.yaw + float(rng.normal(0, 0.05)), 0.0)
+            self.slipped = True
+            self.events.append((t, "slipped", f"capacity {g.capacity:.1f} N < "
+                                              f"{g.required:.1f} N"))
+
+    def halt(self, t: float | None = None) -> None:
+        t = self._t(t)
+        self._update(t)
+        self.arm.halt(t)
+
+    def reset_arm(self, t: float | None = None) -> None:
+        self.arm.reset(self._t(t))
+
+    def arm_state(self, t: float | None = None) -> ArmState:
+        t = self._t(t)
+        pos, rot = self.arm.pose_at(t)
+        return ArmState(stamp=t, position=pos.copy(), rotation=rot.copy(),
+                        moving=self.arm.moving(t) and not self.arm.fault_at(t),
+                        fault=("protective_stop: " + self.arm.fault_at(t)
+                               if self.arm.fault_at(t) else ""),
+                        seq=self.arm.seq)
+
+    # ------------------------------------------------------------------ hand
+
+    def _release_if_opening(self, t: float, opening: bool) -> None:
+        if self.state != "held" or not opening:
+            return
+        lp = self.lettuce_pose(t)
+        assert lp is not None
+        self._pose = LettucePose(lp.x, lp.y, lp.yaw, 0.0)
+        self._attach = None
+        px, py, _ = self.cfg.place_point
+        if np.hypot(lp.x - px, lp.y - py) <= self.cfg.place_radius:
+            self.state = "placed"
+        else:
+            self.state = "dropped"
+        self.events.append((t, self.state, f"released at ({lp.x:.0f}, {lp.y:.0f}) mm"))
+
+    def hand_velocity(self, v: Array, t: float | None = None) -> None:
+        t = self._t(t)
+        self._update(t)
+        v = np.asarray(v, float)
+        self._release_if_opening(t, bool(np.any(v < 0)))
+        self.joints.set_velocity(t, v, self._force)
+
+    def hand_position(self, flex: Array, preshape: float, t: float | None = None,
+                      speed: float | None = None) -> None:
+        t = self._t(t)
+        self._update(t)
+        cur, _ = self._finger_state(t)
+        flex = np.asarray(flex, float)
+        self._release_if_opening(t, bool(np.any(flex < cur - 0.05)))
+        self.joints.set_position(t, flex, preshape, self._force, speed)
+
+    def hand_stop(self, t: float | None = None) -> None:
+        t = self._t(t)
+        self._update(t)
+        self.joints.stop(t, self._force)
+
+    def hand_sample(self, t: float, seq: int) -> TactileSample:
+        """The hand_state sample at ``t`` (noise keyed by ``seq`` for reproducibility)."""
+        tc = self.cfg.tactile
+        p = self._update(t)
+        rng = np.random.default_rng([self._key, 1, int(seq)])
+        raw = self._offsets + rng.normal(0.0, tc.noise_sigma, p.shape) + p
+        raw = np.clip(np.rint(raw), -tc.saturation - 1, tc.saturation)
+        contact = p > tc.contact_threshold
+        f = self.faults
+        if f.stuck_sensor is not None:
+            k, i, val = f.stuck_sensor
+            raw[k, i] = val
+        if f.saturated_sensor is not None:
+            k, i = f.saturated_sensor
+            raw[k, i] = tc.saturation
+            contact[k, i] = True
+        flex, stalled = self.joints.flex_at(t, self._force)
+        closing = self.joints.closing(t) and not bool(np.all(stalled))
+        return TactileSample(stamp=float(t), seq=int(seq), pressure=raw.astype(np.float32),
+                             contact=contact, flex=flex.astype(np.float32),
+                             preshape=float(self.joints.preshape_at(t)), closing=closing)
+
+    # ------------------------------------------------------------------ camera
+
+    def _view(self, t: float, with_scene: bool = True) -> SceneView:
+        items: list[tuple[Lettuce, LettucePose]] = []
+        lp = self.lettuce_pose(t) if with_scene else None
+        if lp is not None and self.lettuce is not None:
+            if self.state == "on_table":
+                sl = self._contact(t)[3]
+                lp = LettucePose(lp.x + float(sl[0]), lp.y + float(sl[1]), lp.yaw, lp.z)
+            items.append((self.lettuce, lp))
+        gripper = None
+        if with_scene:
+            pos, rot = self.arm.pose_at(t)
+            x0, x1, y0, y1 = self.cfg.table_area
+            if x0 <= pos[0] <= x1 and y0 <= pos[1] <= y1:
+                gripper = (pos, rot)
+        return SceneView(items, gripper)
+
+    def ideal_depth(self, t: float | None = None) -> Array:
+        """Noise-free depth (float mm) of the scene at ``t`` (for tests and features work)."""
+        return self.renderer.ideal_depth(self._view(self._t(t)))
+
+    def capture(self, t: float | None = None, color: bool = True) -> DepthFrame:
+        """A fresh noisy depth frame (+ colour JPEG) of the scene at ``t``."""
+        t = self._t(t)
+        self._update(t)
+        self._frame_seq += 1
+        view = self._view(t)
+        rng = np.random.default_rng([self._key, 2, self._frame_seq])
+        depth = self.renderer.depth(view, rng)
+        jpeg = self.renderer.color_jpeg(view) if color else np.zeros(0, np.uint8)
+        w, h = self.cfg.color_size if color else (0, 0)
+        return DepthFrame(stamp=t, seq=self._frame_seq, depth=depth, color_jpeg=jpeg,
+                          color_width=w, color_height=h)
+
+    def reference(self) -> DepthFrame:
+        """The empty table, rendered once with its own noise (as captured at commissioning)."""
+        if self._reference is None:
+            view = self._view(0.0, with_scene=False)
+            rng = np.random.default_rng([self._key, 3])
+            depth = self.renderer.depth(view, rng)
+            jpeg = self.renderer.color_jpeg(view)
+            w, h = self.cfg.color_size
+            self._reference = DepthFrame(stamp=self.clock.now(), seq=0, depth=depth,
+                                         color_jpeg=jpeg, color_width=w, color_height=h,
+                                         reference=True)
+        return self._reference
+
+    # ------------------------------------------------------------------ truth
+
+    @property
+    def truth(self) -> Truth:
+        return self.truth_at(None)
+
+    def truth_at(self, t: float | None) -> Truth:
+        t = self._t(t)
+        lt, lp = self.lettuce, self.lettuce_pose(t)
+        if lt is None or lp is None:
+            raise ConfigError("no scene: call World.new_scene() first", field="scene")
+        self._update(t)
+        return Truth(scene=self.scene, batch=self.batch_name, lettuce_index=lt.index,
+                     centre=np.array([lp.x, lp.y, lp.z]), theta=float(lp.yaw),
+                     length=lt.length, width=lt.width, height=lt.height,
+                     root_stiffness=lt.root_stiffness, leaf_stiffness=lt.leaf_stiffness,
+                     mass=lt.mass, weight=lt.mass * G, damage_limit=lt.damage_limit,
+                     com=lp.point_to_base(lt.com_u), state=self.state, bruised=self.bruised,
+                     slipped=self.slipped, peak_pressure=self.peak_pressure,
+                     events=list(self.events), lettuce=lt)
