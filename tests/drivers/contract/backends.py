@@ -26,14 +26,16 @@ class Harness:
     period: float = 0.025  # hand sample period in the device's clock
 
 
-def sim_context(seed: int = 7) -> BackendContext:
+def sim_context(seed: int = 7, rate: float = 4.0) -> BackendContext:
     try:
         backends = importlib.import_module("drivers.sim.backends")
     except ModuleNotFoundError as err:
         if err.name != "drivers.sim.backends":
             raise
         pytest.skip("drivers.sim.backends is not in the tree yet")
-    ctx: BackendContext = backends.make_sim_context(seed)
+    # 4× wall time, like the stand-ins: at make_sim_context's default 50× a 25 ms tick is 0.5 ms
+    # of wall time, below the event loop's scheduling jitter, and samples come ticks apart
+    ctx: BackendContext = backends.make_sim_context(seed, clock=ScaledClock(rate))
     return ctx
 
 

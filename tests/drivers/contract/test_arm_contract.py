@@ -43,13 +43,13 @@ async def test_stop_during_a_move_halts_it(backend: str) -> None:
     async with backends.arm(backend) as h:
         target = move(550.0, 100.0, 200.0, speed=20.0)  # ~10 s of travel
         task = asyncio.create_task(h.device.move(target))
-        await asyncio.sleep(0.3)
+        await h.clock.sleep(0.5)  # device time: the arm is well under way, far from the target
         await h.device.stop()
         with pytest.raises(DeviceError) as ei:
             await asyncio.wait_for(task, 5)
         assert not isinstance(ei.value, ProtectiveStop)
         a = h.device.state()
-        await asyncio.sleep(0.2)
+        await h.clock.sleep(0.5)
         b = h.device.state()
         assert not close_to(b, target)
         assert float(np.linalg.norm(b.position - a.position)) < 1.0  # it stays where it halted
