@@ -923,3 +923,73 @@ class _TransitionListener:
 
 def _up(mm: float) -> Any:
     return np.array([0.0, 0.0, mm])
+
+
+# ---------------------------------------------------------------- assembly helpers for `run`
+
+def recording_dir(config: Config, settings: Settings) -> Any:
+    """Where this cell's recordings go: ``[recorder] directory``, relative to
+    ``<[cell] data_dir>/<cell_id>/`` (logs are per cell and per run, gathered centrally)."""
+    from pathlib import Path
+
+    d = Path(settings.recorder.directory)
+    return d if d.is_absolute() else Path(config.cell.data_dir) / config.cell.cell_id / d
+
+
+def load_policy(settings: Settings) -> Any:
+    """The policy named by ``[policy] model``, its checksum checked against ``[policy]
+    checksum`` when one is given."""
+    from policies.policy import Policy
+
+    if not settings.policy.model:
+        raise PolicyError("no policy configured: set [policy] model to a trained model "
+                          "directory (cellctl train)", field="policy.model")
+    policy = Policy.load(settings.policy.model)
+    want = settings.policy.checksum
+    if want and str(policy.checksum) != want:
+        raise PolicyError(f"model {settings.policy.model} has checksum {policy.checksum}, the "
+                          f"config expects {want}; deploy the intended model or update "
+                          "[policy] checksum", field="policy.checksum")
+    return policy
+
+
+def build(config: Config, session: Any, policy: PolicyLike, *, clock: Clock | None = None,
+          run_id: str | None = None, **kwargs: Any) -> Supervisor:
+    """A Supervisor with its recorder set up from the config (``kwargs`` go to Supervisor)."""
+    from cellctl.recorder import Recorder, config_metadata
+
+    settings = kwargs.pop("settings", None) or load_settings(config)
+    recorder = kwargs.pop("recorder", None)
+    if recorder is None:
+        recorder = Recorder(recording_dir(config, settings), settings.recorder,
+                            cell_id=config.cell.cell_id, run_id=run_id,
+                            metadata={"config": config_metadata(config)})
+    return Supervisor(config, session, policy, settings=settings, clock=clock,
+                      recorder=recorder, **kwargs)
+
+
+async def serve(config: Config, policy: PolicyLike, *, stop: asyncio.Event | None = None,
+                **kwargs: Any) -> dict[str, Any]:
+    """Run the cell against whatever drivers are on the bus until ``stop`` is set or
+    SIGTERM/SIGINT arrives; motion is aborted on the way out. Returns the final status."""
+    import signal
+
+    from cellctl.bus import open_session
+    from cellctl.commands import CommandServer
+
+    stop = stop or asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, stop.set)
+    with open_session(config.bus) as session:
+        sup = build(config, session, policy, **kwargs)
+        async with sup:
+            server = CommandServer(session, sup)
+            try:
+                await stop.wait()
+            finally:
+                sup.health.stopping()
+                server.close()
+            status = sup.status()
+    return status

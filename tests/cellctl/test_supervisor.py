@@ -282,3 +282,20 @@ async def test_ceiling_trips_second_line() -> None:
     w2 = _Watch([30.0, 30.0, 30.0], ceiling=100.0, grace=8.0)
     s.closing = False  # the edge already stopped: settling pressure is not its fault
     assert w2.check(s, spt) == "" and w2.check(s, spt) == ""
+
+
+async def test_real_feature_module_sees_only_the_pick_area() -> None:
+    """policies.features on the fake world: the lettuce already placed at the place point is in
+    view but outside the pick area, so it is neither a second object nor the next one; verify
+    uses find_blobs on the pick and place regions."""
+    rig = Rig()
+    kw = rig.kwargs()
+    kw.pop("features")
+    async with Supervisor(rig.config, None, rig.policy, clock=FakeClock(), **kw) as s:
+        rig.presence.all()
+        await asyncio.sleep(0.01)
+        await s.start(cycles=3)
+        assert await s.wait_resting(20) == "idle"
+        assert s.successes == 3 and rig.world.placed == 3
+        assert s.cycle is not None and s.cycle.state is not None
+        assert abs(s.cycle.state[0] - rig.world.pos[0]) > 100  # the new lettuce's state
