@@ -45,8 +45,31 @@ def check_backend(device: str, name: str) -> None:
                           field=f"{device}.backend")
 
 
+def driver_bus(cfg: config_mod.Config, device: str, listen: list[str] | None = None,
+               connect: list[str] | None = None) -> BusConfig:
+    """The bus of a driver run alone: ``[bus]``, then ``[<device>.node] listen/connect``, then
+    the command line, each replacing the one before."""
+    from drivers.node import split_options
+
+    node, _ = split_options(getattr(cfg, device).options)
+    bus = cfg.bus
+    n_listen, n_connect = node.get("listen"), node.get("connect")
+    for name, value in (("listen", n_listen), ("connect", n_connect)):
+        if value is not None and not (isinstance(value, list)
+                                      and all(isinstance(e, str) for e in value)):
+            raise ConfigError(f"{device}.node.{name} must be a list of endpoints like "
+                              "'tcp/127.0.0.1:7447'", field=f"{device}.node.{name}")
+    listen_eps = list(n_listen) if n_listen is not None else list(bus.listen)
+    connect_eps = list(n_connect) if n_connect is not None else list(bus.connect)
+    return BusConfig(mode=bus.mode, listen=list(listen) if listen else listen_eps,
+                     connect=list(connect) if connect else connect_eps,
+                     multicast_scouting=bus.multicast_scouting, user=bus.user,
+                     password=bus.password, zenoh_config=bus.zenoh_config)
+
+
 async def run_driver(cfg: config_mod.Config, device: str, backend: str | None = None,
-                     stop: asyncio.Event | None = None, ready: Any = None) -> None:
+                     stop: asyncio.Event | None = None, ready: Any = None,
+                     bus: BusConfig | None = None) -> None:
     """One device node in this process, on wall time (a real device's clock)."""
     from drivers.base import REGISTRY, BackendContext
     from drivers.node import Node, serve
@@ -66,7 +89,7 @@ async def run_driver(cfg: config_mod.Config, device: str, backend: str | None = 
     def make(session: Any) -> Sequence[Node]:
         return [make_node(device, session, keys, impl, clock, node_opts)]
 
-    await serve(cfg.bus, make, stop, ready)
+    await serve(bus or driver_bus(cfg, device), make, stop, ready)
 
 
 def register(app: typer.Typer) -> None:
@@ -95,9 +118,9 @@ def register(app: typer.Typer) -> None:
             raise ConfigError(f"unknown device {device!r}; choose one of {list(DEVICES)}",
                               field="device")
         cfg = load_config(config, cell)
-        cfg.bus = override_bus(cfg.bus, listen, connect)
+        bus = driver_bus(cfg, device, listen, connect)
         check_backend(device, backend or getattr(cfg, device).backend)
-        asyncio.run(run_driver(cfg, device, backend))
+        asyncio.run(run_driver(cfg, device, backend, bus=bus))
 
     @app.command("sim")
     def sim(

@@ -25,7 +25,7 @@ import zenoh
 from cellctl import log
 from cellctl.bus import BusConfig, Service, open_session, publisher
 from cellctl.clock import Clock
-from cellctl.errors import ConfigError, DeviceError, DeviceTimeout, WireError
+from cellctl.errors import CellError, ConfigError, DeviceError, DeviceTimeout, WireError
 from cellctl.keys import Keys
 from cellctl.wire import Message
 
@@ -34,6 +34,9 @@ T = TypeVar("T")
 S = TypeVar("S")  # what a watched stream yields once decoded
 
 NODE_OPTIONS = "node"  # [<device>.node] sub-table: the node's own settings, not the backend's
+# keys of [<device>.node] that replace [bus] listen/connect for a driver run on its own
+# (`cellctl driver`): a driver on the cell PC must not listen on the supervisor's endpoint
+NODE_BUS_KEYS = ("listen", "connect")
 
 
 def split_options(options: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -128,7 +131,7 @@ class Node(abc.ABC):
         try:
             await self.backend.start()
         except Exception as err:
-            if isinstance(err, DeviceError):
+            if isinstance(err, CellError):
                 raise
             raise DeviceError(f"{self.device} backend failed to start: {err}",
                               device=self.device) from err

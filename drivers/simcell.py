@@ -22,7 +22,7 @@ from cellctl.keys import DEVICES, Keys
 from drivers.base import REGISTRY, BackendContext
 from drivers.denso.node import ArmNode, ArmNodeConfig
 from drivers.kinect.node import CameraNode, CameraNodeConfig
-from drivers.node import Node, serve, split_options
+from drivers.node import NODE_BUS_KEYS, Node, serve, split_options
 from drivers.reflex.node import HandNode, hand_node_config
 
 SIM_BACKEND = "sim"
@@ -31,7 +31,8 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
 def make_node(device: str, session: zenoh.Session, keys: Keys, backend: Any, clock: Clock,
               node_options: dict[str, Any]) -> Node:
-    """The node for ``device`` with its ``[<device>.node]`` settings."""
+    """The node for ``device`` with its ``[<device>.node]`` settings (bus keys aside)."""
+    node_options = {k: v for k, v in node_options.items() if k not in NODE_BUS_KEYS}
     if device == "arm":
         return ArmNode(session, keys, backend, clock, ArmNodeConfig.from_options(node_options))
     if device == "hand":

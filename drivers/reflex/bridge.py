@@ -407,9 +407,12 @@ class Bridge:
         try:
             await run.done.wait()
         except asyncio.CancelledError:
-            # the caller went away: never leave fingers closing unsupervised
+            # the caller went away: never leave fingers closing unsupervised, and do not keep
+            # the hand reserved for a close nobody waits for
             if run.abort("stopped", self.latest):
                 await self._safe_stop()
+            if self._run is run:
+                self._run = None
             raise
         finally:
             watchdog.cancel()

@@ -37,11 +37,13 @@ class ScriptedHand(Hand):
         self.i = 0
         self.preshape = 0.0
         self.events: list[tuple[Any, ...]] = []
+        self._more: asyncio.Event | None = None
 
     async def read(self) -> TactileSample:
         await asyncio.sleep(0)
-        if self.i >= len(self.pressures):
-            await asyncio.Event().wait()  # the stream ends: block like a silent device
+        while self.i >= len(self.pressures):
+            self._more = asyncio.Event()
+            await self._more.wait()  # the stream ends: block like a silent device
         i = self.i
         hook = self.hooks.get(i)
         if hook is not None:
@@ -57,6 +59,12 @@ class ScriptedHand(Hand):
                              pressure=np.asarray(self.pressures[i], np.float32),
                              contact=contact, flex=np.asarray(flex, np.float32),
                              preshape=self.preshape)
+
+    def extend(self, pressures: list[np.ndarray]) -> None:
+        """More samples for a stream that ran dry (wakes a blocked read)."""
+        self.pressures = [*self.pressures, *pressures]
+        if self._more is not None:
+            self._more.set()
 
     async def set_velocity(self, flex_velocity: tuple[float, float, float]) -> None:
         self.events.append(("velocity", tuple(float(v) for v in flex_velocity)))

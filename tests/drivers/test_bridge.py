@@ -307,3 +307,23 @@ async def test_samples_carry_the_closing_flag() -> None:
     samples = [m for m in published if isinstance(m, TactileSample)]
     flags = [s.closing for s in samples]
     assert all(flags[: result.seq]) and not any(flags[result.seq:])
+
+
+async def test_caller_cancelling_a_close_stops_the_hand_and_frees_it() -> None:
+    clock = FakeClock()
+    hand = ScriptedHand(QUIET[:4])
+    bridge = Bridge(hand, clock)
+    loop = asyncio.create_task(bridge.run())
+    for _ in range(10):
+        await asyncio.sleep(0)
+    first = asyncio.create_task(bridge.close_until(cmd(THR)))
+    await asyncio.sleep(0)
+    first.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await first
+    assert hand.events[-1] == ("stop",) and not bridge.closing
+    # the hand is free for the next close (it would be refused as "already closing" otherwise)
+    hand.extend([QUIET[0]] * 50)
+    second = await asyncio.wait_for(bridge.close_until(cmd(THR, timeout=0.2)), 2)
+    assert second.reason == "timeout"
+    loop.cancel()

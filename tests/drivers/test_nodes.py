@@ -398,3 +398,56 @@ def test_cli_unknown_backend_lists_the_known_ones(capsys: pytest.CaptureFixture[
     assert main(["driver", "gripper"]) == 2
     assert "unknown device 'gripper'" in capsys.readouterr().err
 
+
+
+def test_driver_bus_precedence_bus_then_node_table_then_command_line() -> None:
+    from drivers.cli import driver_bus
+
+    cfg = from_dict({"bus": {"listen": ["tcp/0.0.0.0:7447"], "connect": ["tcp/10.0.0.1:7447"]},
+                     "arm": {"backend": "bcap", "node": {"listen": [],
+                                                        "connect": ["tcp/127.0.0.1:7447"]}}})
+    bus = driver_bus(cfg, "arm")
+    assert bus.listen == [] and bus.connect == ["tcp/127.0.0.1:7447"]
+    assert driver_bus(cfg, "camera").listen == ["tcp/0.0.0.0:7447"]
+    cli = driver_bus(cfg, "arm", listen=["tcp/127.0.0.1:9000"], connect=None)
+    assert cli.listen == ["tcp/127.0.0.1:9000"] and cli.connect == ["tcp/127.0.0.1:7447"]
+    from cellctl.errors import ConfigError
+
+    bad = from_dict({"hand": {"node": {"connect": "tcp/127.0.0.1:1"}}})
+    with pytest.raises(ConfigError, match=re.escape("hand.node.connect")):
+        driver_bus(bad, "hand")
+
+
+async def test_run_driver_builds_backend_and_node_from_the_config(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    from drivers.base import REGISTRY, BackendContext
+    from drivers.cli import run_driver
+
+    made: list[tuple[dict[str, Any], BackendContext]] = []
+
+    def factory(options: dict[str, Any], ctx: BackendContext) -> FakeArm:
+        made.append((options, ctx))
+        return FakeArm(ctx.clock)
+
+    # a throw-away backend name, removed again after the test (other suites list the names)
+    monkeypatch.setitem(REGISTRY._factories, ("arm", "test-fake"), factory)
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    cfg = from_dict({"cell": {"cell_id": "drv"},
+                     "arm": {"backend": "test-fake", "host": "192.0.2.1",
+                             "node": {"state_rate": 20.0, "connect": [], "listen": [ep]}}})
+    stop = asyncio.Event()
+    nodes: list[Node] = []
+    task = asyncio.create_task(run_driver(cfg, "arm", stop=stop, ready=nodes.extend))
+    try:
+        with open_session(BusConfig(connect=[ep])) as client:
+            watch = Liveliness(client, "cell/drv/*/alive")
+            assert await asyncio.wait_for(watch.queue.get(), 5) == ("cell/drv/arm/alive", True)
+            await asyncio.sleep(0.1)
+            st = await ArmClient(client, Keys("drv")).move(move(420.0))
+    finally:
+        stop.set()
+        await asyncio.wait_for(task, 5)
+    assert st.position[2] == pytest.approx(420.0)
+    options, ctx = made[0]
+    assert options == {"host": "192.0.2.1"} and ctx.world is None and ctx.cell_id == "drv"
+    assert isinstance(nodes[0], ArmNode) and nodes[0].cfg.state_rate == 20.0
