@@ -118,10 +118,15 @@ class GridResult:
     n_fits: int
     seconds: float
     constant: NDArray[np.bool_]  # outputs with no variance (not searched)
+    cell_seconds: Array | None = None  # (n_gamma, n_C) wall time per grid point, all outputs
+    n_refits: int = 0  # capped winners re-fitted without the cap
 
     def summary(self, names: tuple[str, ...]) -> dict[str, Any]:
         return {
-            "n_fits": self.n_fits, "seconds": round(self.seconds, 3),
+            "n_fits": self.n_fits, "n_exact_refits": self.n_refits,
+            "seconds": round(self.seconds, 3),
+            "cell_seconds": (None if self.cell_seconds is None
+                             else np.round(self.cell_seconds, 3).tolist()),
             "per_output": {
                 n: {"C": float(c), "gamma": float(g), "cv_eps_loss": float(lo),
                     "constant": bool(k)}
@@ -157,7 +162,8 @@ def grid_search(x: Array, y: Array, groups: NDArray[np.int64], options: GridOpti
     losses = np.full((n_out, len(gs), len(cs)), np.nan)
     capped = np.zeros_like(losses, dtype=bool)
     live_outputs = [k for k in range(n_out) if not constant[k]]
-    n_fits = 0
+    n_fits = n_refits = 0
+    cell_s = np.zeros((len(gs), len(cs)))
     jobs = opt.n_jobs or os.cpu_count() or 1
     total = len(gs) * len(cs)
     with ThreadPoolExecutor(max_workers=jobs) as pool:
@@ -169,6 +175,7 @@ def grid_search(x: Array, y: Array, groups: NDArray[np.int64], options: GridOpti
             rises = dict.fromkeys(live_outputs, 0)
             free = dict.fromkeys(live_outputs, False)  # box inactive at the last C
             for step, ci in enumerate(order_c):
+                t_cell = time.perf_counter()
                 for k in live_outputs:
                     if free[k]:
                         # No α reached the bound C, so every larger C has the same optimum:
@@ -189,6 +196,7 @@ def grid_search(x: Array, y: Array, groups: NDArray[np.int64], options: GridOpti
                     if step > 0:
                         prev = losses[k, gi, order_c[step - 1]]
                         rises[k] = rises[k] + 1 if losses[k, gi, ci] > prev else 0
+                cell_s[gi, ci] = time.perf_counter() - t_cell
                 if progress:
                     progress("grid search", gi * len(cs) + step + 1, total)
             # exact re-fit of capped points that could still win
@@ -203,6 +211,7 @@ def grid_search(x: Array, y: Array, groups: NDArray[np.int64], options: GridOpti
                                  np.ascontiguousarray(kfull[np.ix_(va, tr)]), y[va, k], cs[bj],
                                  opt.epsilon, None, opt.tol) for tr, va in folds]
                 n_fits += len(res)
+                n_refits += 1
                 losses[k, bi, bj] = float(np.mean([r[0] for r in res]))
                 capped[k, bi, bj] = False
     best_c = np.full(n_out, cs[order_c[0]])
@@ -212,7 +221,7 @@ def grid_search(x: Array, y: Array, groups: NDArray[np.int64], options: GridOpti
         bi, bj = (int(v) for v in np.unravel_index(np.nanargmin(losses[k]), losses[k].shape))
         best_c[k], best_g[k], best_l[k] = cs[bj], gs[bi], losses[k, bi, bj]
     return GridResult(losses, capped, best_c, best_g, best_l, n_fits,
-                      time.perf_counter() - t0, constant)
+                      time.perf_counter() - t0, constant, cell_s, n_refits)
 
 
 @dataclass
@@ -238,16 +247,33 @@ class FittedSVR:
             rows = np.flatnonzero(np.any(self.dual_coef[:, outs] != 0.0, axis=1))
             if len(rows):
                 self.groups.append((float(g), rows, outs))
-        self._prepared = [(g, np.ascontiguousarray(self.support_vectors[rows]),
-                           np.ascontiguousarray(self.dual_coef[np.ix_(rows, outs)]), outs)
-                          for g, rows, outs in self.groups]
+        self._sv = np.ascontiguousarray(self.support_vectors)
+        self._sv_sq = np.sum(self._sv * self._sv, axis=1)
+        # Per γ the full-height coefficient block (zero rows for the union's other members): one
+        # exp over all distances beats gathering a sub-matrix first.
+        self._prepared = [(g, np.ascontiguousarray(self.dual_coef[:, outs]), outs)
+                          for g, _rows, outs in self.groups]
 
     def predict(self, z: Array) -> Array:
-        """Eq. (5) fused: one kernel per distinct γ against the union of SVs, then dot products."""
-        z = np.atleast_2d(z)
+        """Eq. (5) fused: squared distances of the states to the union of all support vectors
+        once, one exp per distinct γ, then one matrix product for that γ's outputs."""
+        z = np.atleast_2d(np.asarray(z, dtype=float))
         out = np.broadcast_to(self.intercept, (len(z), len(self.intercept))).copy()
-        for g, sv, w, outs in self._prepared:
-            out[:, outs] += rbf(z, sv, g) @ w
+        if not self._prepared:
+            return out
+        if len(z) <= 8:  # exact differences: cheap for a few states, no cancellation
+            d2 = np.sum((z[:, None, :] - self._sv[None, :, :]) ** 2, axis=2)
+        else:  # ‖z‖² + ‖s‖² − 2 z·s, in place (memory traffic dominates at this size)
+            d2 = z @ self._sv.T
+            d2 *= -2.0
+            d2 += np.sum(z * z, axis=1)[:, None]
+            d2 += self._sv_sq[None, :]
+            np.maximum(d2, 0.0, out=d2)
+        k = np.empty_like(d2)
+        for g, w, outs in self._prepared:
+            np.multiply(d2, -g, out=k)
+            np.exp(k, out=k)
+            out[:, outs] += k @ w
         return out
 
 
@@ -291,20 +317,20 @@ def fit(x: Array, y: Array, c: Array, gamma: Array, epsilon: float, n_jobs: int 
 
 
 def from_sklearn(models: list[SVR], n_features: int) -> FittedSVR:
-    """Fused form of RBF-kernel scikit-learn SVRs (one per output), e.g. for comparison."""
-    svs: list[Array] = []
-    cols: list[tuple[int, int, Array]] = []
-    start = 0
+    """Fused form of RBF-kernel scikit-learn SVRs (one per output) fitted on the same training
+    rows: support vectors are united by their training-row index (``support_``)."""
+    rows: dict[int, Array] = {}
+    for m in models:
+        for i, v in zip(m.support_, np.asarray(m.support_vectors_, float), strict=True):
+            rows.setdefault(int(i), v)
+    order = sorted(rows)
+    pos = {r: j for j, r in enumerate(order)}
+    w = np.zeros((len(order), len(models)))
     for k, m in enumerate(models):
-        sv = np.asarray(m.support_vectors_, float).reshape(-1, n_features)
-        svs.append(sv)
-        cols.append((k, start, np.asarray(m.dual_coef_, float).ravel()))
-        start += len(sv)
-    w = np.zeros((start, len(models)))
-    for k, s0, a in cols:
-        w[s0:s0 + len(a), k] = a
+        for i, a in zip(m.support_, np.asarray(m.dual_coef_, float).ravel(), strict=True):
+            w[pos[int(i)], k] = a
     return FittedSVR(
-        np.vstack(svs) if svs else np.zeros((0, n_features)), w,
+        np.array([rows[r] for r in order]).reshape(-1, n_features), w,
         np.array([float(m.intercept_[0]) for m in models]),
         np.array([float(m._gamma) for m in models]), np.array([float(m.C) for m in models]),
         float(models[0].epsilon),
