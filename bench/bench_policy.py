@@ -90,7 +90,7 @@ def bench_grid(n_demos: int, jobs: int) -> None:
     ours = grid_search(x, y, g, opt)
     t_ours = time.perf_counter() - t
     t = time.perf_counter()
-    shared = grid_search(x, y, g, GridOptions(n_jobs=jobs, prune_after_rises=0, max_iter=None))
+    grid_search(x, y, g, GridOptions(n_jobs=jobs, prune_after_rises=0, max_iter=None))
     t_shared = time.perf_counter() - t
     scorer = make_scorer(lambda yt, yp: eps_loss(yt, yp, opt.epsilon), greater_is_better=False)
     t = time.perf_counter()
