@@ -247,10 +247,12 @@ class Supervisor:
         self._watch: _Watch | None = None
         self._last_tactile: Any = None
         self._table_xy: tuple[Any, Any] | None = None
+        self._pick_mask: Any = None
         self._log = cell_log.get("cellctl.supervisor", cell=self.keys.cell_id)
         self._opened = False
         self._ready_sent = False
         self._phase_started: tuple[str, float] | None = None
+        self._flush_task: asyncio.Task[None] | None = None
         self._halting = False  # abort/fault in progress: the runner must not restart a phase
         self.bad_tactile = 0
 
@@ -322,6 +324,8 @@ class Supervisor:
         if self.recorder is not None:
             if self.cycle is not None and not self.cycle.finished:
                 self._finish_cycle("aborted", "supervisor shut down")
+            if self._flush_task is not None:
+                await asyncio.wait({self._flush_task})
             self.recorder.close()
         self._opened = False
 
@@ -507,11 +511,19 @@ class Supervisor:
                    duration_s=summary["duration_s"])
         if self.recorder is not None:
             self.recorder.cycle(summary)
-            try:
-                self.recorder.end_cycle()
-            except Exception as err:  # a full disk must not stop the cell mid-motion
-                self._emit("error", "recording_failed", error=str(err))
+            # the chunk flush compresses a cycle's worth of images: off the loop, in order
+            prev = self._flush_task
+            self._flush_task = asyncio.create_task(self._end_recording_cycle(prev))
         self._publish({"kind": "cycle", **summary})
+
+    async def _end_recording_cycle(self, prev: asyncio.Task[None] | None) -> None:
+        if prev is not None:
+            await asyncio.wait({prev})
+        assert self.recorder is not None
+        try:
+            await asyncio.to_thread(self.recorder.end_cycle)
+        except Exception as err:  # a full disk must not stop the cell mid-motion
+            self._emit("error", "recording_failed", error=str(err))
 
     async def _run_phase(self, state: str) -> str:
         structlog.contextvars.bind_contextvars(state=state)
@@ -882,9 +894,11 @@ class Supervisor:
         return np.where((d > 0) & (ref > 0), ref - d, 0.0)
 
     def _pick_area_mask(self) -> Any:
-        x, y = self._table_coordinates()
-        a = self.settings.layout.pick_area
-        return (x >= a[0]) & (x <= a[1]) & (y >= a[2]) & (y <= a[3])
+        if self._pick_mask is None:  # fixed by the layout and the camera: computed once
+            x, y = self._table_coordinates()
+            a = self.settings.layout.pick_area
+            self._pick_mask = (x >= a[0]) & (x <= a[1]) & (y >= a[2]) & (y <= a[3])
+        return self._pick_mask
 
     def _object_in(self, h: Any, roi: Any) -> bool:
         lay = self.settings.layout

@@ -78,8 +78,13 @@ class Gate:
         self.entered = asyncio.Event()
         self.release = asyncio.Event()
         self.errors: dict[str, tuple[int, Exception]] = {}
+        self.latency = 0.0  # s of wall time every device call takes (benchmarks)
+        self.total_calls = 0
 
     async def check(self, verb: str) -> None:
+        self.total_calls += 1
+        if self.latency:
+            await asyncio.sleep(self.latency)
         n = self.calls.get(verb, 0)
         self.calls[verb] = n + 1
         if verb in self.errors and self.errors[verb][0] == n:
