@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import statistics
+import contextlib
 import sys
 import tempfile
 import time
@@ -31,13 +31,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from cellctl import log  # noqa: E402
-from cellctl.recorder import Recorder  # noqa: E402
-from cellctl.settings import RecorderSettings  # noqa: E402
-from cellctl.supervisor import Supervisor  # noqa: E402
-from drivers.messages import CloseCommand, MoveCommand  # noqa: E402
-from drivers.reflex.tactile import significant_pressure  # noqa: E402
-from tests.cellctl.supervisor_fakes import Rig, Tactile  # noqa: E402
+from cellctl import log
+from cellctl.recorder import Recorder
+from cellctl.settings import RecorderSettings
+from cellctl.supervisor import Supervisor
+from drivers.messages import CloseCommand, MoveCommand
+from drivers.reflex.tactile import significant_pressure
+from tests.cellctl.supervisor_fakes import Rig, Tactile
 
 
 class Probe:
@@ -57,10 +57,8 @@ class Probe:
     async def stop(self) -> dict[str, float]:
         assert self._task is not None
         self._task.cancel()
-        try:
+        with contextlib.suppress(asyncio.CancelledError):
             await self._task
-        except asyncio.CancelledError:
-            pass
         lags = sorted(self.lags)
         return {"p50": lags[len(lags) // 2] * 1e3, "p99": lags[int(len(lags) * 0.99)] * 1e3,
                 "max": lags[-1] * 1e3, "n": len(lags)}
@@ -82,6 +80,10 @@ async def bare_consumer(queue: asyncio.Queue[Any]) -> None:
         significant_pressure(s.pressure)
 
 
+def up(mm: float) -> Any:
+    return np.array([0.0, 0.0, mm])
+
+
 async def bare_cycle(rig: Rig) -> None:
     """The same device awaits and model calls as one supervised cycle, nothing else."""
     arm, hand, cam, feats, pol = rig.arm, rig.hand, rig.camera, rig.features, rig.policy
@@ -97,12 +99,12 @@ async def bare_cycle(rig: Rig) -> None:
     for pos in (a.position - r[:, 2] * 120, a.position):
         await arm.move(MoveCommand(pos, r))
     await hand.close_until(CloseCommand(np.asarray(a.spt, float), 100.0))
-    await arm.move(MoveCommand(a.position + [0, 0, 150], r))
+    await arm.move(MoveCommand(a.position + up(150), r))
     pp = np.array([550.0, 480.0, 0.0])
-    for pos in (pp + [0, 0, 210], pp + [0, 0, 60]):
+    for pos in (pp + up(210), pp + up(60)):
         await arm.move(MoveCommand(pos, r))
     await hand.open()
-    await arm.move(MoveCommand(pp + [0, 0, 210], r))
+    await arm.move(MoveCommand(pp + up(210), r))
     await arm.move(MoveCommand(np.array([350.0, 100.0, 450.0]), r))
     d = (await cam.capture(color=False)).depth
     await asyncio.to_thread(lambda: feats.height_image(d, ref.depth, None) > 12)
