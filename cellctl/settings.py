@@ -56,6 +56,9 @@ class SupervisorSettings:
     # second line: spt above the predicted threshold by more than this (counts) while the
     # bridge still reports closing means the edge did not stop; covers the 40 Hz overshoot
     watch_grace: float = 8.0
+    # during a close, no tactile sample for this long (s) means the hand or its bridge froze:
+    # liveliness only notices a frozen peer at lease expiry (10 s), far too late for a close
+    tactile_stale: float = 0.5
     # lowest threshold sent to the bridge (counts): below it sensor offsets (~±3) trigger a stop
     min_threshold: float = 5.0
     # finger flex speed while free / once contact is seen (rad/s); slower final speed bounds
@@ -81,7 +84,7 @@ class SupervisorSettings:
     def __post_init__(self) -> None:
         for name in ("capture_timeout", "predict_timeout", "approach_timeout", "close_timeout",
                      "lift_timeout", "place_timeout", "verify_timeout", "stopping_timeout",
-                     "watch_grace", "min_threshold", "close_speed", "close_final_speed",
+                     "watch_grace", "tactile_stale", "min_threshold", "close_speed", "close_final_speed",
                      "close_give_up", "move_speed", "approach_speed", "carry_speed",
                      "ready_timeout", "stop_deadline"):
             _positive(name, getattr(self, name))

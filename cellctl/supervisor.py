@@ -246,6 +246,7 @@ class Supervisor:
         self._arm_state: ArmState | None = None
         self._watch: _Watch | None = None
         self._last_tactile: Any = None
+        self._last_tactile_at = float("-inf")
         self._table_xy: tuple[Any, Any] | None = None
         self._pick_mask: Any = None
         self._log = cell_log.get("cellctl.supervisor", cell=self.keys.cell_id)
@@ -659,6 +660,7 @@ class Supervisor:
                     continue
                 spt = significant_pressure(sample.pressure)
                 self._last_tactile = sample
+                self._last_tactile_at = self.clock.now()
                 if self.recorder is not None:
                     self.recorder.tactile(sample, spt)
                 w = self._watch
@@ -667,6 +669,17 @@ class Supervisor:
         finally:
             if hasattr(inbox, "undeclare"):
                 inbox.undeclare()
+
+    async def _tactile_staleness(self, since: float) -> None:
+        """Raise when the tactile stream stops during a close (a frozen hand or bridge)."""
+        limit = self.settings.supervisor.tactile_stale
+        while True:
+            await self.clock.sleep(limit / 4)
+            last = max(since, self._last_tactile_at)
+            if self.clock.now() - last > limit:
+                raise DeviceTimeout(f"no tactile sample for {self.clock.now() - last:.2f} s "
+                                    "during a close; the hand or its bridge is frozen",
+                                    device="hand")
 
     async def _second_line_stop(self, reason: str) -> None:
         self.second_line_stops += 1
@@ -785,12 +798,19 @@ class Supervisor:
                            preshape=float(np.clip(a.pre, 0.0, 3.2)),
                            flex_start=float(np.clip(a.f, 0.0, 3.2)))
         self._watch = _Watch(thr, s.pressure_ceiling, s.watch_grace)
+        stale = asyncio.create_task(self._tactile_staleness(self.clock.now()))
         try:
-            res = await self._call("hand", self.hand.close_until(
+            close = asyncio.ensure_future(self._call("hand", self.hand.close_until(
                 cmd, timeout=s.close_give_up + self.deadlines["hand"]),
-                s.close_give_up + self.deadlines["hand"])
+                s.close_give_up + self.deadlines["hand"]))
+            await asyncio.wait({close, stale}, return_when=asyncio.FIRST_COMPLETED)
+            if not close.done():
+                close.cancel()
+                stale.result()  # raises the staleness DeviceTimeout
+            res = close.result()
         finally:
             self._watch = None
+            stale.cancel()
         self.cycle.close = res
         if self.recorder is not None and self._arm_state is not None:
             self.recorder.pose("actual", self._arm_state.position, self._arm_state.rotation)

@@ -299,3 +299,16 @@ async def test_real_feature_module_sees_only_the_pick_area() -> None:
         assert s.successes == 3 and rig.world.placed == 3
         assert s.cycle is not None and s.cycle.state is not None
         assert abs(s.cycle.state[0] - rig.world.pos[0]) > 100  # the new lettuce's state
+
+
+async def test_frozen_tactile_stream_during_close_faults(rig: Rig, sup: Supervisor) -> None:
+    """Liveliness sees a frozen bridge only at lease expiry; the close has its own watchdog."""
+    rig.gate.hang["close"] = 0  # the bridge accepted the close and then went silent
+    await sup.start(cycles=1)
+    await asyncio.wait_for(rig.gate.entered.wait(), 5)
+    await sup.fake_clock.advance(0.3)  # type: ignore[attr-defined]
+    assert sup.state == "close_until_threshold"  # within tactile_stale (0.5 s)
+    await sup.fake_clock.advance(0.4)  # type: ignore[attr-defined]
+    assert await settle(sup, "fault") == "fault"
+    assert sup.last_fault is not None and "no tactile sample" in sup.last_fault["message"]
+    assert rig.hand.stops >= 1 and rig.arm.stops >= 1
