@@ -84,7 +84,8 @@ class SupervisorSettings:
     def __post_init__(self) -> None:
         for name in ("capture_timeout", "predict_timeout", "approach_timeout", "close_timeout",
                      "lift_timeout", "place_timeout", "verify_timeout", "stopping_timeout",
-                     "watch_grace", "tactile_stale", "min_threshold", "close_speed", "close_final_speed",
+                     "watch_grace", "tactile_stale", "min_threshold", "close_speed",
+                     "close_final_speed",
                      "close_give_up", "move_speed", "approach_speed", "carry_speed",
                      "ready_timeout", "stop_deadline"):
             _positive(name, getattr(self, name))
