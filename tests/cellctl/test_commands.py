@@ -165,3 +165,30 @@ async def test_bad_payload_refused_over_the_bus(bus: tuple[Any, Any]) -> None:
         reply = await asyncio.to_thread(raw)
         assert reply["ok"] is False and reply["error"] == "WireError"
         assert cell.sup.state == "idle"
+
+
+async def test_cli_verbs_against_a_running_cell(bus: tuple[Any, Any],
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    from cellctl.cli import main as cli_main
+
+    a, _ = loopback_pair()
+    ep = a.listen[0]
+    with open_session(a) as cell_side:
+        async with Cell("cli1", cell_side) as cell:
+            def cli(*args: str) -> int:
+                return cli_main([*args, "--cell", "cli1", "--connect", ep, "--sender", "op"])
+
+            assert await asyncio.to_thread(cli, "status") == 0
+            out = capsys.readouterr().out
+            assert "cell cli1: idle" in out and "arm=up" in out and "fake-0001" in out
+            assert await asyncio.to_thread(cli, "stop") == 2
+            assert "stop refused by cell cli1" in capsys.readouterr().err
+            assert await asyncio.to_thread(cli, "start", "--cycles", "1") == 0
+            assert "start: ok (idle → capture)" in capsys.readouterr().out
+            assert await cell.sup.wait_resting(5) == "idle"
+            assert await asyncio.to_thread(cli, "status", "--json") == 0
+            # the supervisor in this process logs to stdout too: take the reply line
+            line = next(ln for ln in capsys.readouterr().out.splitlines()
+                        if ln.startswith('{"ok"'))
+            st = json.loads(line)
+            assert st["status"]["successes"] == 1 and st["sender"] == "op"
