@@ -136,3 +136,37 @@ def test_consistent_only_at_least_as_good_on_clean_targets() -> None:
         if tc[g]["r2_mean"] is not None:
             assert tc[g]["r2_mean"] >= ti[g]["r2_mean"] - 0.005, g
     assert np.mean(labels[~keep] != CONSISTENT) > 0.6
+
+
+def test_constant_action_column_trains_and_predicts_the_constant(tmp_path: Path) -> None:
+    d, _ = make_demos(60, 0.0, seed=41)
+    d.actions[:, ACTION_COLUMNS.index("pre")] = 0.35  # a teacher who never changes the preshape
+    p = tmp_path / "const.csv"
+    d.to_csv(p)
+    out = tmp_path / "m"
+    assert main(["train", str(p), "--out", str(out)]) == 0
+    from policies.policy import Policy
+
+    pol = Policy.load(out)
+    a = pol.predict(sample_states(5, np.random.default_rng(1)))
+    np.testing.assert_allclose(a[:, ACTION_COLUMNS.index("pre")], 0.35, rtol=0, atol=1e-12)
+    r = json.loads((out / "report.json").read_text())
+    assert r["table_i"]["consistent_only"]["columns"]["pre"] is None  # R² undefined, not NaN
+    assert r["grid_search"]["per_output"]["pre"]["constant"] is True
+
+
+def test_progress_display_only_on_a_terminal(monkeypatch) -> None:
+    import io
+
+    from policies import cli as pcli
+
+    class Tty(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    for stream, expect in ((Tty(), True), (io.StringIO(), False)):
+        monkeypatch.setattr(pcli.sys, "stderr", stream)
+        prog = pcli._Progress()
+        prog("grid search", 3, 25)
+        prog.close()
+        assert ("grid search: 3/25" in stream.getvalue()) is expect
