@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import os
 import time
+from collections.abc import Callable
 from typing import Any, Protocol
 
 import sdnotify
@@ -57,12 +58,16 @@ class Health:
     def stopping(self) -> None:
         self.notifier.notify("STOPPING=1")
 
-    async def watchdog_loop(self) -> None:
-        """Ping while the loop runs; returns at once when there is no watchdog."""
+    async def watchdog_loop(self, healthy: Callable[[], bool] | None = None) -> None:
+        """Ping while the loop runs (and ``healthy()`` holds: a supervisor whose own tasks
+        died is as stuck as a stalled loop); returns at once when there is no watchdog."""
         if self.interval is None:
             return
         last = time.monotonic()
         while True:
+            if healthy is not None and not healthy():
+                self.notifier.notify("STATUS=supervisor task died; waiting for the watchdog")
+                return  # no more pings: systemd restarts the service after WatchdogSec
             self.notifier.notify("WATCHDOG=1")
             self.pings += 1
             await asyncio.sleep(self.interval)  # wall time on purpose: systemd counts wall time

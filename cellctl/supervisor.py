@@ -254,6 +254,7 @@ class Supervisor:
         self._ready_sent = False
         self._phase_started: tuple[str, float] | None = None
         self._flush_task: asyncio.Task[None] | None = None
+        self._phase_state = ""
         self._halting = False  # abort/fault in progress: the runner must not restart a phase
         self.bad_tactile = 0
 
@@ -301,11 +302,24 @@ class Supervisor:
             self.recorder.set_metadata("cellctl", {
                 "model_checksum": str(getattr(self.policy, "checksum", "")),
                 "cell_id": self.keys.cell_id})
-        for coro in (self._runner(), self._presence_loop(), self._tactile_loop(),
-                     self._ready_timer(), self.health.watchdog_loop()):
-            self._tasks.append(asyncio.create_task(coro))
+        critical = [asyncio.create_task(c) for c in (self._runner(), self._presence_loop(),
+                                                     self._tactile_loop())]
+        for t in critical:
+            t.add_done_callback(self._critical_done)
+        self._tasks.extend(critical)
+        self._tasks.append(asyncio.create_task(self._ready_timer()))
+        self._tasks.append(asyncio.create_task(self.health.watchdog_loop(
+            lambda: not any(t.done() for t in critical))))
         self._emit("info", "supervisor_started", model_checksum=getattr(self.policy,
                                                                         "checksum", ""))
+
+    def _critical_done(self, task: asyncio.Task[Any]) -> None:
+        if task.cancelled() or not self._opened:
+            return
+        err = task.exception()
+        self._log.critical("supervisor_task_died", task=task.get_name(),
+                           error=repr(err), cycle=self.cycle.number if self.cycle else None,
+                           state=self.state)
 
     async def close(self) -> None:
         """Halt motion if a cycle is running, stop the tasks, close the recording."""
@@ -409,8 +423,8 @@ class Supervisor:
                                ("idle", "fault", "aborted") else "already stopping")
         await self._send("stop", expect=self.state)
         self._emit("info", "stop_requested", sender=sender)
-        if self.state == "stopping" and self.cycle is not None:
-            self._cancel_phase()  # capture/predict: nothing moved toward the lettuce yet
+        if self.state == "stopping" and self._phase_state in ("capture", "predict"):
+            self._cancel_phase()  # nothing moved toward the lettuce yet
         return self.state
 
     async def abort(self, sender: str = "unknown") -> str:
@@ -483,6 +497,7 @@ class Supervisor:
                 continue
             if state == "capture" and (self.cycle is None or self.cycle.finished):
                 self._begin_cycle()
+            self._phase_state = state
             self._phase_task = asyncio.create_task(self._run_phase(state))
             await asyncio.wait({self._phase_task})
             task, self._phase_task = self._phase_task, None
@@ -578,8 +593,9 @@ class Supervisor:
         async def one(device: str, aw: Awaitable[None]) -> None:
             try:
                 await self._call(device, aw, d)
-            except CellError as err:
-                self._emit("error", "stop_failed", device=device, error=err.message)
+            except Exception as err:  # never let a failed stop keep the cell out of fault
+                self._emit("error", "stop_failed", device=device,
+                           error=getattr(err, "message", repr(err)))
 
         await asyncio.gather(one("arm", self.arm.stop()), one("hand", self.hand.stop()))
 

@@ -58,3 +58,17 @@ async def test_pings_come_from_the_loop_and_stop_when_it_stalls() -> None:
     await asyncio.sleep(0.05)
     task.cancel()
     assert h.max_gap >= 0.3  # systemd would have seen the gap
+
+
+async def test_pings_stop_when_a_supervisor_task_died() -> None:
+    n = Notes()
+    ok = [True]
+    h = Health(n, interval=0.01)
+    task = asyncio.create_task(h.watchdog_loop(lambda: ok[0]))
+    await asyncio.sleep(0.05)
+    ok[0] = False
+    await asyncio.wait_for(task, 1)  # the loop ends: systemd restarts after WatchdogSec
+    pings = n.sent.count("WATCHDOG=1")
+    await asyncio.sleep(0.05)
+    assert pings >= 2 and n.sent.count("WATCHDOG=1") == pings
+    assert "task died" in n.sent[-1]
