@@ -181,6 +181,8 @@ def train(demos: Demonstrations, out_dir: str | os.PathLike[str],
         fres = consistency_filter(s, a, fopt)
         keep, reasons, state_model = fres.keep, fres.reasons, fres.model_s
         filter_summary: dict[str, Any] = fres.summary()
+        filter_summary["g_d"] = np.round(fres.g_d, 5).tolist()  # per CSV row, > 0 = D-inlier
+        filter_summary["g_s"] = np.round(fres.g_s, 5).tolist()  # per CSV row, < 0 = state outlier
     else:
         state_model = fit_one_class(s, fopt.nu_s, fopt.gamma_factors, fopt.n_folds, fopt.seed)
         keep = np.ones(n, dtype=bool)
@@ -229,8 +231,7 @@ def train(demos: Demonstrations, out_dir: str | os.PathLike[str],
         "n_demos": n,
         "n_kept": int(keep.sum()),
         "rejected": rejected,
-        "reasons": {str(int(r)): why for r, why in zip(demos.rows, reasons, strict=True)
-                    if not why.startswith(KEPT_INLIER)},
+        "reasons": list(reasons),  # one per CSV data row, in file order
         "n_train": len(tr), "n_train_kept": len(tr_kept), "n_validation": len(val),
         "n_train_augmented": main.n_rows,
         "validation_rows": [int(r) for r in demos.rows[val]],

@@ -37,6 +37,8 @@ def test_train_writes_report(trained: Path, demo_csv) -> None:
     assert r["n_demos"] == 100
     assert r["n_kept"] == 100 - len(r["rejected"])
     assert all(0 <= i < 100 for i in r["rejected"])
+    assert len(r["reasons"]) == 100
+    assert [i for i, why in enumerate(r["reasons"]) if why.startswith("rejected")] == r["rejected"]
     # the rejected rows are mostly the planted ones
     assert np.mean(labels[r["rejected"]] != CONSISTENT) >= 0.5
     assert set(r["hyperparameters"]["per_output"]) == set(ACTION_COLUMNS)
