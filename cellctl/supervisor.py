@@ -255,6 +255,7 @@ class Supervisor:
         self._phase_started: tuple[str, float] | None = None
         self._flush_task: asyncio.Task[None] | None = None
         self._phase_state = ""
+        self._needs_homing = True  # the arm's pose is unknown until it has been sent home
         self._halting = False  # abort/fault in progress: the runner must not restart a phase
         self.bad_tactile = 0
 
@@ -431,6 +432,7 @@ class Supervisor:
         if self.state == "aborted":
             raise self._refuse("abort", "already aborted; send reset or start")
         self._halting = True
+        self._needs_homing = True
         try:
             halt = asyncio.create_task(self._halt_motion())
             self._cancel_phase()
@@ -605,6 +607,7 @@ class Supervisor:
         if self.state not in ACTIVE_STATES or self._halting:
             return  # the first fault (or an abort) already stops the cell
         self._halting = True
+        self._needs_homing = True
         try:
             if cancel:
                 self._cancel_phase()
@@ -728,6 +731,13 @@ class Supervisor:
         return st
 
     async def _capture(self) -> str:
+        if self._needs_homing:
+            # after start-up, a fault or an abort the arm may be anywhere (over the table, in
+            # the camera's view); the operator has cleared the cell before starting again
+            self._emit("info", "homing")
+            await self._call("hand", self.hand.open())
+            await self._go_home()
+            self._needs_homing = False
         if self._reference is None:
             self._reference = await self._call("camera", self.camera.reference())
         frame = await self._call("camera", self.camera.capture(color=True))

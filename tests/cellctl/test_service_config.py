@@ -73,7 +73,7 @@ async def test_production_acl_only_operators_command_the_cell(tmp_path: Path) ->
                     await asyncio.to_thread(as_user, user, "status")
             with pytest.raises(DeviceTimeout):  # wrong password: no link at all
                 await asyncio.to_thread(as_user, "hmi", "status", "wrong")
-            rig.gate.hang["move"] = 0
+            rig.gate.hang["move"] = 1  # pre-grasp (move 0 is homing)
             await asyncio.to_thread(as_user, "hmi", "put:start")
             await sup.wait_state("approach", timeout=3)
             await asyncio.to_thread(as_user, "foxglove-bridge", "put:abort")

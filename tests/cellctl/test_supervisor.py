@@ -53,7 +53,8 @@ async def test_cycles_succeed_and_count(rig: Rig, sup: Supervisor) -> None:
     assert list(cmd.thresholds) == [25.0, 25.0, 30.0] and cmd.ceiling == 100.0
     assert cmd.flex_start == pytest.approx(0.3) and cmd.preshape == pytest.approx(0.2)
     # approach: pre-grasp 120 mm above p along -d1, then a linear move down to p
-    pre, down = rig.arm.moves[0], rig.arm.moves[1]
+    home, pre, down = rig.arm.moves[0], rig.arm.moves[1], rig.arm.moves[2]
+    assert list(home.position) == [350.0, 100.0, 450.0]  # sent home before the first capture
     assert not pre.linear and down.linear
     assert pre.position[2] - down.position[2] == pytest.approx(120.0)
     assert rig.arm.stops == 0 and rig.hand.stops == 0
@@ -85,20 +86,22 @@ async def test_empty_pick_area_idles(rig: Rig, sup: Supervisor) -> None:
     assert rig.arm.moves[-1].position[2] == 450.0  # went home
 
 
-# (gate verb, call index that hangs, phase it hangs in); arm moves per cycle:
-# 0 pre-grasp, 1 down (approach), 2 lift, 3 above place, 4 down, 5 up, 6 home (place)
+# (gate verb, call index that hangs, phase it hangs in); arm moves of the first cycle:
+# 0 home (capture), 1 pre-grasp, 2 down (approach), 3 lift, 4 above place, 5 down, 6 up,
+# 7 home (place), then 8 home (stopping); hand opens: 0 homing, 1 release at the place point
 TIMEOUTS = [
+    ("move", 0, "capture"),
     ("reference", 0, "capture"),
     ("capture", 0, "capture"),
     ("preshape", 0, "approach"),
-    ("move", 0, "approach"),
     ("move", 1, "approach"),
+    ("move", 2, "approach"),
     ("close", 0, "close_until_threshold"),
-    ("move", 2, "lift"),
-    ("move", 4, "place"),
-    ("open", 0, "place"),
+    ("move", 3, "lift"),
+    ("move", 5, "place"),
+    ("open", 1, "place"),
     ("capture", 1, "verify"),
-    ("move", 7, "stopping"),
+    ("move", 8, "stopping"),
 ]
 
 
@@ -147,7 +150,7 @@ async def test_error_reply_faults(rig: Rig, sup: Supervisor, verb: str, index: i
 
 @pytest.mark.parametrize("device", ["arm", "hand", "camera"])
 async def test_device_gone_mid_cycle_faults(rig: Rig, sup: Supervisor, device: str) -> None:
-    rig.gate.hang["move"] = 1  # the arm is on its way down to the lettuce
+    rig.gate.hang["move"] = 2  # the arm is on its way down to the lettuce
     await sup.start(cycles=1)
     await asyncio.wait_for(rig.gate.entered.wait(), 5)
     rig.presence.set(device, False)
@@ -191,11 +194,11 @@ async def test_ood_state_refused_when_configured() -> None:
         assert await s.wait_resting(5) == "fault"
         assert s.last_fault is not None
         assert s.last_fault["error"] == "StateOutOfDistribution"
-        assert rig.arm.moves == []  # nothing moved toward the lettuce
+        assert len(rig.arm.moves) == 1  # homing only: nothing moved toward the lettuce
 
 
 async def test_stop_finishes_the_cycle_then_idles(rig: Rig, sup: Supervisor) -> None:
-    rig.gate.hang["move"] = 2  # holding the lettuce, lifting
+    rig.gate.hang["move"] = 3  # holding the lettuce, lifting
     await sup.start()
     await asyncio.wait_for(rig.gate.entered.wait(), 5)
     assert await sup.stop() == "lift"
@@ -216,21 +219,22 @@ async def test_stop_before_motion_goes_home_at_once(rig: Rig, sup: Supervisor) -
 
 
 async def test_abort_halts_motion_now(rig: Rig, sup: Supervisor) -> None:
-    rig.gate.hang["move"] = 1
+    rig.gate.hang["move"] = 2
     await sup.start()
     await asyncio.wait_for(rig.gate.entered.wait(), 5)
     assert await sup.abort(sender="test") == "aborted"
     assert rig.arm.stops == 1 and rig.hand.stops == 1
-    assert len(rig.arm.moves) == 1  # the hanging move never completed
+    assert len(rig.arm.moves) == 2  # home, pre-grasp; the hanging move never completed
     with pytest.raises(CommandRefused):
         await sup.abort()
     with pytest.raises(CommandRefused):
         await sup.stop()
     rig.gate.hang.clear()
     rig.gate.release.set()
-    await sup.start(cycles=1)  # from aborted: resets the arm and runs
+    await sup.start(cycles=1)  # from aborted: resets the arm, sends it home, runs
     assert await sup.wait_resting(5) == "idle"
     assert rig.arm.resets == 1 and sup.successes == 1
+    assert list(rig.arm.moves[2].position) == [350.0, 100.0, 450.0]
 
 
 @pytest.mark.parametrize(("verb", "state"), [("stop", "idle"), ("reset", "idle")])
