@@ -237,6 +237,9 @@ class Supervisor:
         self.second_line_stops = 0
         self.cycle: Cycle | None = None
         self.event_hooks: list[Callable[[dict[str, Any]], None]] = []
+        # awaited at the start of every cycle's capture, with the cycle number, inside the
+        # capture timeout (the embedded sim cell asks its world for a new scene here)
+        self.before_cycle: list[Callable[[int], Awaitable[None]]] = []
         self._lock = asyncio.Lock()
         self._changed = asyncio.Event()
         self._phase_task: asyncio.Task[str] | None = None
@@ -738,6 +741,9 @@ class Supervisor:
             await self._call("hand", self.hand.open())
             await self._go_home()
             self._needs_homing = False
+        assert self.cycle is not None
+        for hook in self.before_cycle:
+            await hook(self.cycle.number)
         if self._reference is None:
             self._reference = await self._call("camera", self.camera.reference())
         frame = await self._call("camera", self.camera.capture(color=True))

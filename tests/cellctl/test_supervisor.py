@@ -316,3 +316,16 @@ async def test_frozen_tactile_stream_during_close_faults(rig: Rig, sup: Supervis
     assert await settle(sup, "fault") == "fault"
     assert sup.last_fault is not None and "no tactile sample" in sup.last_fault["message"]
     assert rig.hand.stops >= 1 and rig.arm.stops >= 1
+
+
+async def test_before_cycle_hooks_run_each_cycle_inside_capture(rig: Rig, sup: Supervisor
+                                                                ) -> None:
+    seen: list[tuple[int, str]] = []
+
+    async def hook(n: int) -> None:
+        seen.append((n, sup.state))
+
+    sup.before_cycle.append(hook)
+    await sup.start(cycles=2)
+    assert await sup.wait_resting(5) == "idle"
+    assert seen == [(1, "capture"), (2, "capture")]
