@@ -135,6 +135,9 @@ def register(app: typer.Typer) -> None:
         ] = None,
         cell: Annotated[str | None, typer.Option(
             help="cell id (overrides the config's cell id)")] = None,
+        auto_scene: Annotated[bool, typer.Option(
+            help="place a new head once the last one has left the table and been verified")
+        ] = True,
         log_level: Annotated[str, typer.Option(help="debug, info, warning, error")] = "info",
     ) -> None:
         """Run the simulated world and the three device nodes in one process."""
@@ -145,4 +148,4 @@ def register(app: typer.Typer) -> None:
         if not rate > 0:
             raise ConfigError(f"--rate must be > 0, got {rate}", field="rate")
         cfg = load_config(config, cell)
-        asyncio.run(run_sim(cfg, rate=rate, seed=seed, listen=listen))
+        asyncio.run(run_sim(cfg, rate=rate, seed=seed, listen=listen, auto_scene=auto_scene))

@@ -45,6 +45,7 @@ NONE, STOP, SET_VELOCITY, SET_POSITION = 0, 1, 2, 3
 # Close phases.
 PRECURL, CLOSING, SETTLING, DONE = 0, 1, 2, 3
 
+MAX_LAG_SAMPLES = 40.0  # cap on the lag-based extra lookahead (1 s at 40 Hz)
 SATURATION = 127.0  # raw counts where a TakkTile sensor saturates (public ReFlex sim uses 127)
 
 
@@ -106,10 +107,12 @@ def significant_pressure_rows(rows: list[list[float]], out: list[float],
 class CloseRun:
     """The state of one close: fed one sample at a time by the bridge loop."""
 
-    def __init__(self, cmd: CloseCommand, cfg: BridgeConfig, latest: TactileSample | None
-                 ) -> None:
+    def __init__(self, cmd: CloseCommand, cfg: BridgeConfig, latest: TactileSample | None,
+                 period: float = 0.025) -> None:
         self.cmd = cmd
         self.cfg = cfg
+        self.period = period
+        self.max_lag = 0.0  # s: worst age of a sample when processed (bridge behind its hand)
         self.thr = [float(t) for t in cmd.thresholds]
         # a saturated sensor cannot show whether it passed the ceiling: saturation caps it
         self.ceiling = min(float(cmd.ceiling), cfg.saturation)
@@ -143,8 +146,12 @@ class CloseRun:
 
     # ------------------------------------------------------------------ per sample
 
-    def step(self, s: TactileSample) -> int:
-        """Process one sample; return the action the loop must issue now (before publishing)."""
+    def step(self, s: TactileSample, now: float | None = None) -> int:
+        """Process one sample; return the action the loop must issue now (before publishing).
+
+        ``now`` (the bridge clock, same time base as the backend's stamps) tells how old the
+        sample is: a bridge running behind its hand sees the past while the fingers move on, so
+        the ceiling is predicted that many samples further ahead."""
         rows = s.pressure.tolist()
         spt = self.spt
         mx = self.maxima
@@ -179,6 +186,13 @@ class CloseRun:
         prev = self.prev_max
         if prev is not None:
             la = self.cfg.ceiling_lookahead
+            if now is not None:
+                lag = now - s.stamp
+                if lag > self.period:
+                    if lag > self.max_lag:
+                        self.max_lag = lag
+                    # behind by lag: the fingers are that far ahead of what this sample shows
+                    la += min(lag / self.period, MAX_LAG_SAMPLES)
             for k in range(N_FINGERS):
                 rise = mx[k] - prev[k]
                 if rise > 0.0 and mx[k] + la * rise >= ceiling:
@@ -350,7 +364,7 @@ class Bridge:
             self.latest = s
             run = self._run
             if run is not None:
-                action = run.step(s)
+                action = run.step(s, self.last_sample_time)
                 s.closing = not run.stopped
                 if action != NONE:
                     await self._act(action, run)
@@ -400,7 +414,7 @@ class Bridge:
         if self._run is not None:
             raise CommandRefused("the hand is already closing; stop it first", state="closing",
                                  verb="close")
-        run = CloseRun(cmd, self.cfg, self.latest)
+        run = CloseRun(cmd, self.cfg, self.latest, float(self.hand.period))
         self._run = run
         self.last_sample_time = self.clock.now()
         watchdog = asyncio.ensure_future(self._watch_stall(run))
@@ -425,6 +439,10 @@ class Bridge:
         assert run.result is not None
         self._log.info("close_done", reason=run.result.reason, finger=run.result.finger,
                        seq=run.result.seq, spt=[round(v, 2) for v in run.result.spt.tolist()])
+        if run.max_lag > 2 * run.period:
+            self._log.warning("bridge_behind", max_lag=round(run.max_lag, 4),
+                              hint="the bridge processed samples late: the stop acted on old "
+                                   "values; lighten the host's load or lower the sim rate")
         return run.result
 
     async def _watch_stall(self, run: CloseRun) -> None:

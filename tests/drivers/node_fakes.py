@@ -29,7 +29,11 @@ class ScriptedHand(Hand):
 
     def __init__(self, pressures: list[np.ndarray], flex: list[np.ndarray] | None = None,
                  hooks: dict[int, Callable[[], Any]] | None = None,
-                 contact: list[np.ndarray] | None = None) -> None:
+                 contact: list[np.ndarray] | None = None,
+                 lag: tuple[Any, float] | None = None) -> None:
+        # lag = (FakeClock, s): the clock is moved to stamp + s before each sample is handed
+        # over, i.e. the reader is that far behind the hand
+        self.lag = lag
         self.pressures = pressures
         self.flex = flex
         self.contact = contact
@@ -51,6 +55,9 @@ class ScriptedHand(Hand):
             if inspect.isawaitable(r):
                 await r
         self.i += 1
+        if self.lag is not None:
+            clock, behind = self.lag
+            await clock.advance(max(0.0, i * self.period + behind - clock.now()))
         self.events.append(("read", i))
         flex = self.flex[i] if self.flex is not None else np.zeros(3, np.float32)
         contact = (self.contact[i] if self.contact is not None

@@ -52,9 +52,9 @@ def oracle_threshold(pressures: list[np.ndarray], thr: tuple[float, float, float
 
 
 async def run_close(hand: Any, command: CloseCommand, cfg: BridgeConfig | None = None,
-                    hooks_bridge: list[Bridge] | None = None) -> tuple[CloseResult, Bridge,
-                                                                       list[Any]]:
-    clock = FakeClock()
+                    hooks_bridge: list[Bridge] | None = None, clock: FakeClock | None = None
+                    ) -> tuple[CloseResult, Bridge, list[Any]]:
+    clock = clock or FakeClock()
     published: list[Any] = []
     bridge = Bridge(hand, clock, cfg, on_sample=published.append, on_result=published.append)
     if hooks_bridge is not None:
@@ -327,3 +327,20 @@ async def test_caller_cancelling_a_close_stops_the_hand_and_frees_it() -> None:
     second = await asyncio.wait_for(bridge.close_until(cmd(THR, timeout=0.2)), 2)
     assert second.reason == "timeout"
     loop.cancel()
+
+
+@pytest.mark.parametrize("behind", [0.0, 0.05, 0.1])
+async def test_a_bridge_running_behind_predicts_the_ceiling_further_ahead(behind: float) -> None:
+    """Samples processed late (host overloaded; the sim's backlog) show the past while the
+    fingers move on: the predictive ceiling looks ahead by the lag too."""
+    fast = ramps((4.0, 0.0, 0.0), starts=(2, 2, 2))
+    mx = [float(p.max()) for p in fast]
+    la = 1.0 + (behind / 0.025 if behind > 0.025 else 0.0)
+    expect = next(i for i in range(1, N) if mx[i] + la * (mx[i] - mx[i - 1]) >= 75.0)
+    clock = FakeClock()
+    hand = ScriptedHand(fast, lag=(clock, behind))
+    result, _, _ = await run_close(hand, cmd((70.0, 70.0, 70.0), 75.0, timeout=5.0),
+                                   BridgeConfig(stall_timeout=5.0), clock=clock)
+    assert (result.reason, result.seq) == ("ceiling", expect)
+    if behind >= 0.05:
+        assert expect < next(i for i in range(1, N) if mx[i] + (mx[i] - mx[i - 1]) >= 75.0)

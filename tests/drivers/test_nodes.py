@@ -451,3 +451,95 @@ async def test_run_driver_builds_backend_and_node_from_the_config(
     options, ctx = made[0]
     assert options == {"host": "192.0.2.1"} and ctx.world is None and ctx.cell_id == "drv"
     assert isinstance(nodes[0], ArmNode) and nodes[0].cfg.state_rate == 20.0
+
+
+async def test_cellctl_sim_over_the_shared_world_grasps_a_lettuce() -> None:
+    """The whole chain on the real sim world: truth from the sim node, depth sees the head,
+    the teacher's intended grasp closes to its threshold at the edge and the lift holds."""
+    pytest.importorskip("drivers.sim.backends")
+    from cellctl.bus import query
+    from drivers.sim.teacher import SimTeacher
+    from drivers.sim.world import World
+    from drivers.simcell import SceneRequest, SimScene
+
+    options = {"seed": 11}
+    cfg = from_dict({"cell": {"cell_id": "sw"}, "sim": options})
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    stop = asyncio.Event()
+    # wall time: a sim hand sample costs milliseconds, faster rates fall behind on this machine
+    task = asyncio.create_task(run_sim(cfg, rate=1.0, listen=[ep], stop=stop))
+    k = Keys("sw")
+    try:
+        with open_session(BusConfig(connect=[ep])) as client:
+            watch = Liveliness(client, "cell/sw/*/alive")
+            seen: set[str] = set()
+            while len(seen) < 4:
+                key, _ = await asyncio.wait_for(watch.queue.get(), 10)
+                seen.add(key.split("/")[2])
+            await asyncio.sleep(0.1)
+            first = await query(client, k.cmd("sim", "truth"), None, SimScene, timeout=5,
+                                device="sim")
+            scene = await query(client, k.cmd("sim", "scene"), SceneRequest(lettuce_index=3),
+                                SimScene, timeout=5, device="sim")
+            cam = CameraClient(client, k)
+            ref = await cam.reference()
+            frame = await cam.capture()
+            truth = scene.to_truth(World.from_options(options))
+            plan = SimTeacher(seed=1).intended(truth)
+            arm, hand = ArmClient(client, k), HandClient(client, k)
+            await hand.preshape(plan.pre)
+            above = plan.position + np.array([0.0, 0.0, 120.0])
+            await arm.move(MoveCommand(above, plan.rotation, speed=600.0))
+            await arm.move(MoveCommand(plan.position, plan.rotation, speed=200.0))
+            result = await hand.close_until(CloseCommand(
+                thresholds=plan.spt, ceiling=100.0, speed=1.0, final_speed=0.3,
+                flex_start=plan.f, timeout=6.0))
+            lift = above + np.array([0.0, 0.0, 60.0])
+            await arm.move(MoveCommand(lift, plan.rotation, speed=250.0))
+            after = await query(client, k.cmd("sim", "truth"), None, SimScene, timeout=5,
+                                device="sim")
+    finally:
+        stop.set()
+        await asyncio.wait_for(task, 10)
+    assert seen == {"arm", "hand", "camera", "sim"}
+    assert first.scene == 1 and first.state == "on_table"
+    assert scene.scene == 2 and scene.lettuce_index == 3
+    # the head stands out of the reference by tens of mm somewhere in the image
+    valid = (ref.depth > 0) & (frame.depth > 0)
+    height = ref.depth.astype(int) - frame.depth.astype(int)
+    assert np.count_nonzero(valid & (height > 40)) > 200
+    assert result.reason == "threshold", result
+    k_ = result.finger
+    assert result.spt[k_] >= plan.spt[k_]
+    assert float(result.pressure.max()) < 100.0 and after.peak_pressure < 100.0
+    assert after.state == "held", after
+
+
+async def test_auto_scene_places_a_new_head_after_the_verification_capture() -> None:
+    from drivers.simcell import AutoSceneCamera
+
+    class World:
+        def __init__(self) -> None:
+            self.scene, self.state = 0, "none"
+
+        def new_scene(self) -> None:
+            self.scene += 1
+            self.state = "on_table"
+
+    world = World()
+    cam = AutoSceneCamera(FakeCamera(WallClock()), world)
+    await cam.capture()  # empty table → a first head
+    assert (world.scene, world.state) == (1, "on_table")
+    await cam.capture()
+    world.state = "held"
+    await cam.capture()
+    world.state = "placed"
+    await cam.reference()  # references do not count
+    await cam.capture()  # the verification still sees the placed head
+    assert world.scene == 1
+    await cam.capture()  # the next cycle's capture gets a new one
+    assert (world.scene, world.state) == (2, "on_table")
+    world.state = "on_table"  # a slip leaves the head in the pick area: retried, not replaced
+    await cam.capture()
+    await cam.capture()
+    assert world.scene == 2
