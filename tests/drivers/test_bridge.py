@@ -161,6 +161,24 @@ async def test_stop_is_issued_in_the_sample_that_decides(
     results = [m for m in published if isinstance(m, CloseResult)]
     assert results == [result]
     assert np.all(result.overshoot >= 0)
+    # nothing moves the fingers after the stop; a close that starts over a limit never moves
+    kinds = [e[0] for e in hand.events]
+    assert not {"velocity", "position"} & set(kinds[kinds.index("stop"):])
+    if index == 0:
+        assert kinds.index("stop") < min((kinds.index(k) for k in ("velocity", "position")
+                                          if k in kinds), default=len(kinds))
+
+
+async def test_threshold_during_the_precurl_stops_in_that_sample() -> None:
+    # fingers pre-curling onto the head already press it: the checks run in every phase
+    p = ramps((4.0, 0.0, 0.0), starts=(1, 50, 50))
+    i, k = oracle_threshold(p, THR)
+    flex = [np.full(3, 0.01 * j, np.float32) for j in range(N)]  # far from flex_start
+    hand = ScriptedHand(p, flex=flex)
+    result, _, _ = await run_close(hand, cmd(THR, flex_start=0.9))
+    assert (result.reason, result.finger, result.seq) == ("threshold", k, i)
+    assert hand.stop_after() == i
+    assert [e[0] for e in hand.events if e[0] != "read"] == ["position", "stop"]
 
 
 async def test_stop_requested_mid_close_reports_the_last_sample() -> None:
