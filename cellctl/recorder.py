@@ -285,10 +285,23 @@ class Recorder:
 
     def end_cycle(self) -> None:
         """Close the chunk (the cycle is safe on disk) and rotate when a limit is reached."""
+        self.flush_cycle()
+        self.rotate_if_due()
+
+    def flush_cycle(self) -> None:
+        """Close the chunk and flush it to disk. Safe from a worker thread while the loop
+        keeps logging (the SDK's writer serialises them)."""
+        writer, current = self._writer, self._current
+        if writer is None or current is None:
+            return
+        writer.flush()
+        current.cycles += 1
+
+    def rotate_if_due(self) -> None:
+        """Start the next file past the size or cycle limit (on the loop: no message may fall
+        between two files)."""
         if self._writer is None or self._current is None:
             return
-        self._writer.flush()
-        self._current.cycles += 1
         s = self.settings
         size = self._current.path.stat().st_size
         if size >= s.max_bytes or (s.max_cycles and self._current.cycles >= s.max_cycles):

@@ -300,12 +300,12 @@ class Supervisor:
             from cellctl.bus import Liveliness
 
             self._presence = Liveliness(self.session, self.keys.alive_all)
-        if self.recorder is not None and self.recorder.path is None:
-            self.recorder.open()
         if self.recorder is not None:
             self.recorder.set_metadata("cellctl", {
                 "model_checksum": str(getattr(self.policy, "checksum", "")),
                 "cell_id": self.keys.cell_id})
+            if self.recorder.path is None:
+                self.recorder.open()
         critical = [asyncio.create_task(c) for c in (self._runner(), self._presence_loop(),
                                                      self._tactile_loop())]
         for t in critical:
@@ -403,6 +403,8 @@ class Supervisor:
         if cycles is not None and (not isinstance(cycles, int) or cycles < 1):
             raise CommandRefused(f"start: cycles must be a positive integer, got {cycles!r}",
                                  verb="start", state=self.state)
+        if self.state == "stopping":
+            raise self._refuse("start", "the cell is stopping; start again once it is idle")
         if self.state in ACTIVE_STATES:
             raise self._refuse("start", "the cell is already running; send stop or abort "
                                         "first")
@@ -453,8 +455,10 @@ class Supervisor:
     async def reset(self, sender: str = "unknown") -> str:
         if self.state not in ("fault", "aborted"):
             raise self._refuse("reset", "only fault or aborted can be reset")
-        with contextlib.suppress(CellError):
+        try:
             await self._call("arm", self.arm.reset(), self.deadlines["arm"])
+        except CellError as err:  # reset still clears the cell; start retries the arm reset
+            self._emit("warning", "arm_reset_failed", error=err.message)
         await self._send("reset", expect=self.state)
         self._emit("info", "reset", sender=sender)
         return self.state
@@ -510,8 +514,11 @@ class Supervisor:
                 continue  # abort or fault took over and already moved the machine
             err = task.exception()
             if err is None:
-                await self._send(task.result(), expect=state)
-                continue
+                try:
+                    await self._send(task.result(), expect=state)
+                    continue
+                except CellError as refused:  # a phase result the machine does not accept
+                    err = refused
             await self._fault(err, phase=state)
 
     def _begin_cycle(self) -> None:
@@ -542,7 +549,8 @@ class Supervisor:
             await asyncio.wait({prev})
         assert self.recorder is not None
         try:
-            await asyncio.to_thread(self.recorder.end_cycle)
+            await asyncio.to_thread(self.recorder.flush_cycle)
+            self.recorder.rotate_if_due()
         except Exception as err:  # a full disk must not stop the cell mid-motion
             self._emit("error", "recording_failed", error=str(err))
 
