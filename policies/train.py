@@ -100,7 +100,12 @@ def r2_table(y_true: Array, y_pred: Array) -> dict[str, Any]:
         vals = [v for n in names if (v := by_name[n]) is not None]
         groups[g] = {"r2_mean": float(np.mean(vals)) if vals else None,
                      "r2_std": float(np.std(vals)) if vals else None, "n_columns": len(vals)}
-    return {"groups": groups, "columns": by_name}
+    # the paper's Table I row: one mean/std over position, orientation and pressure columns
+    paper = [v for g in ("position", "orientation", "pressure") for n in ACTION_GROUPS[g]
+             if (v := by_name[n]) is not None]
+    overall = {"r2_mean": float(np.mean(paper)) if paper else None,
+               "r2_std": float(np.std(paper)) if paper else None, "n_columns": len(paper)}
+    return {"groups": groups, "overall": overall, "columns": by_name}
 
 
 @dataclass
