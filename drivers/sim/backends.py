@@ -91,6 +91,8 @@ class SimArm(Arm):
 
 
 class SimHand(Hand):
+    BACKLOG = 8  # samples a slow reader may fall behind before older ones are dropped
+
     def __init__(self, world: World, clock: Clock, period: float | None = None) -> None:
         self.world = world
         self.clock = clock
@@ -102,7 +104,12 @@ class SimHand(Hand):
 
     async def read(self) -> TactileSample:
         now = self.clock.now()
-        tick = max(self._last_tick + 1, math.ceil(now / self.period - 1e-9))
+        # Like the ROS hand_state queue: a reader a little behind gets every sample in turn
+        # (up to BACKLOG ticks late); one further behind skips to the newest.
+        latest = math.floor(now / self.period + 1e-9)
+        tick = self._last_tick + 1
+        if tick < latest - self.BACKLOG or self._last_tick < 0:
+            tick = max(tick, math.ceil(now / self.period - 1e-9))
         wait = tick * self.period - now
         if wait > 0:
             await self.clock.sleep(wait)
@@ -167,9 +174,9 @@ def make_sim_context(seed: int = 0, clock: Clock | None = None, cell_id: str = "
                      new_scene: bool = True, **world_options: Any) -> BackendContext:
     """A ready BackendContext over a fresh World (for tests and the contract suite).
 
-    ``clock`` defaults to ``ScaledClock(50)`` so moves and 25 ms ticks pass quickly in wall
+    ``clock`` defaults to ``ScaledClock(10)`` so moves and 25 ms ticks pass quickly in wall
     time; pass a ``FakeClock`` for exact, reproducible timing (then advance it)."""
-    clk: Clock = clock if clock is not None else ScaledClock(50.0)
+    clk: Clock = clock if clock is not None else ScaledClock(10.0)
     world = World.from_options({"seed": seed, **world_options}, clk)
     if new_scene:
         world.new_scene()

@@ -20,16 +20,17 @@ T = TypeVar("T")
 
 def _num(section: str, name: str, value: Any, lo: float | None = None,
          hi: float | None = None, strict_lo: bool = False) -> None:
+    where = f"sim.{section}.{name}" if section else f"sim.{name}"
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
-        raise ConfigError(f"sim.{section}.{name} must be a finite number, got {value!r}",
-                          field=f"sim.{section}.{name}")
+        raise ConfigError(f"{where} must be a finite number, got {value!r}",
+                          field=where)
     if lo is not None and (value <= lo if strict_lo else value < lo):
         op = ">" if strict_lo else ">="
-        raise ConfigError(f"sim.{section}.{name} must be {op} {lo}, got {value}",
-                          field=f"sim.{section}.{name}")
+        raise ConfigError(f"{where} must be {op} {lo}, got {value}",
+                          field=where)
     if hi is not None and value > hi:
-        raise ConfigError(f"sim.{section}.{name} must be <= {hi}, got {value}",
-                          field=f"sim.{section}.{name}")
+        raise ConfigError(f"{where} must be <= {hi}, got {value}",
+                          field=where)
 
 
 def _range(section: str, name: str, value: Any, lo: float, hi: float) -> tuple[float, float]:
@@ -94,19 +95,21 @@ class TactileConfig:
     # normal force per raw count on one sensor, N (couples pressure to grip force)
     newton_per_count: float = 0.08
     # a finger stops advancing when its summed force reaches this, N (motor effort balance)
-    stall_force: float = 60.0
+    stall_force: float = 40.0
     # friction coefficient finger pad ↔ lettuce at the root end and the leaf end (leaves tear
     # and slide: much less grip there)
     friction_root: float = 0.9
     friction_leaf: float = 0.25
     # the lift holds when the friction capacity exceeds weight × this (dynamic load of lifting)
-    hold_margin: float = 1.2
+    hold_margin: float = 1.1
     # lever (mm) over which an off-centre grasp's gravity torque doubles the needed grip; the
     # spread of the contacts along the head (preshape) adds to it
     torque_lever: float = 80.0
+    # leaves compact under a squeeze: stiffness doubles at this penetration, mm
+    compaction_depth: float = 20.0
     # a finger sunk this deep into the leaves sits in a pocket whose wall faces it (the
     # contact normal turns halfway toward the finger's push), mm — compliance helps the grip
-    embed_depth: float = 10.0
+    embed_depth: float = 6.0
     # a head on the table slides up to this far along the closing axis to balance the fingers
     # against the thumb (self-centring of a grasp), mm; beyond it the grasp stays off-centre
     max_slide: float = 25.0
@@ -118,8 +121,8 @@ class TactileConfig:
         for name in ("offset_sigma", "noise_sigma", "contact_threshold", "max_slide"):
             _num(s, name, getattr(self, name), 0.0, 100.0)
         _num(s, "saturation", self.saturation, 1.0, 65535.0)
-        for name in ("newton_per_count", "stall_force", "embed_depth", "friction_root",
-                     "friction_leaf", "hold_margin", "torque_lever", "period"):
+        for name in ("newton_per_count", "stall_force", "embed_depth", "compaction_depth",
+                     "friction_root", "friction_leaf", "hold_margin", "torque_lever", "period"):
             _num(s, name, getattr(self, name), 0.0, None, strict_lo=True)
         if self.period > 1.0:
             raise ConfigError("sim.tactile.period must be <= 1 s", field="sim.tactile.period")

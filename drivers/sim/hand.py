@@ -25,6 +25,7 @@ N_SENSORS = 9
 FLEX_MIN = 0.0
 FLEX_MAX = 2.8  # rad, ReFlex flex travel
 PRESHAPE_MAX = 1.6  # rad
+STALL_STEP = 0.04  # rad: sweep resolution of the stall search (< a sensor's width)
 
 
 @dataclass(frozen=True)
@@ -121,19 +122,27 @@ class HandJoints:
         stalled = np.zeros(N_FINGERS, bool)
         for k, j in enumerate(self.flex):
             q = j.free(t)
-            if q > j.q0 + 1e-9 and force(k, q, t) >= self.stall_force:
-                lo, hi = j.q0, q
-                if force(k, lo, t) >= self.stall_force:
-                    q = lo
-                else:
-                    for _ in range(22):  # 2.8 rad / 2²² ≈ 1e-6 rad
-                        mid = 0.5 * (lo + hi)
-                        if force(k, mid, t) >= self.stall_force:
-                            hi = mid
+            if q > j.q0 + 1e-9:
+                # Walk the sweep in small steps so a finger cannot pass through the body
+                # between two evaluations; bisect the step where the force reaches the stall.
+                grid = np.append(np.arange(j.q0, q, STALL_STEP), q)
+                prev = j.q0
+                for g in grid:
+                    if force(k, float(g), t) >= self.stall_force:
+                        lo, hi = prev, float(g)
+                        if force(k, lo, t) >= self.stall_force:
+                            q = lo
                         else:
-                            lo = mid
-                    q = lo
-                stalled[k] = True
+                            for _ in range(16):  # 0.04 rad / 2¹⁶ < 1e-6 rad
+                                mid = 0.5 * (lo + hi)
+                                if force(k, mid, t) >= self.stall_force:
+                                    hi = mid
+                                else:
+                                    lo = mid
+                            q = lo
+                        stalled[k] = True
+                        break
+                    prev = float(g)
             out[k] = q
         return out, stalled
 

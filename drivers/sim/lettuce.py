@@ -51,7 +51,13 @@ class Lettuce:
 
         length = u(ranges.length)
         width = length * u(ranges.width_ratio)
-        height = u(ranges.height)
+        # Bigger heads are taller: the height is half set by the footprint's size, half random
+        # (still spanning the whole configured range), which avoids implausibly flat giants.
+        lo_w = ranges.length[0] * ranges.width_ratio[0]
+        hi_w = ranges.length[1] * ranges.width_ratio[1]
+        size = (width - lo_w) / max(hi_w - lo_w, 1e-9)
+        h_share = 0.55 * float(np.clip(size, 0, 1)) + 0.45 * float(rng.uniform())
+        height = ranges.height[0] + (ranges.height[1] - ranges.height[0]) * h_share
         n = u(ranges.root_narrowing)
         r = u(ranges.root_rise)
         amp = tuple(float(x) for x in rng.uniform(0.2, 1.0, len(_LUMP_ORDERS))

@@ -33,8 +33,8 @@ Array = NDArray[np.float64]
 LABELS = ("consistent", "wrong_end", "wrong_orientation", "missed_position", "bad_grip")
 INCONSISTENT = LABELS[1:]
 PALM_OVER_TOP = -5.0  # mm: the palm settles this far over the head's top (−: into the leaves)
-SPT_BASE = 14.0  # raw counts: the lightest squeeze the teacher uses
-SPT_PER_KG = 70.0  # raw counts per kg at root-side stiffness 3 counts/mm
+SPT_BASE = 16.0  # raw counts: the lightest squeeze the teacher uses
+SPT_PER_KG = 95.0  # raw counts per kg at root-side stiffness 3 counts/mm
 
 
 @dataclass

@@ -22,12 +22,12 @@ Model
 - **Hand** (``hand.py``): three rigid fingers (9 sensors each at the ReFlex positions), flex at a
   commanded velocity or toward a target; each sensor's pressure is stiffness(u) × its
   penetration into the body; raw counts = offset (σ 1.5) + noise (σ 0.7) + pressure, clipped at
-  127; a finger stops advancing where its contact force (0.08 N per count) reaches a 60 N stall,
+  127; a finger stops advancing where its contact force (0.08 N per count) reaches a 40 N stall,
   so pressure keeps rising while a close lasts. One sample per 25 ms tick (ReFlex: 40 Hz).
 - **Outcome**: when the arm is commanded up while the fingers touch the head, the grip is
   judged: friction capacity = 2·μ·min(squeeze of thumb, squeeze of fingers 1+2) (squeeze = force
   along the closing axis; μ from 0.35 at the leaves to 0.9 at the root) against the weight ×
-  1.2 × (1 + lever/(80 mm + 2·contact spread)), lever = distance of the grasp from the
+  1.1 × (1 + lever/(80 mm + 2·contact spread)), lever = distance of the grasp from the
   centre of mass. Enough → the
   head moves rigidly with the gripper ("held"); else it slips (stays, nudged). Any sensor above
   the damage limit bruises it. Opening the hand releases it: "placed" within 150 mm of the
@@ -170,6 +170,7 @@ class World:
         self.events: list[tuple[float, str, str]] = []
         self.last_grip: GripEval | None = None
         self._contact_cache: tuple[Any, Any] | None = None
+        self._flex_cache: tuple[Any, Array, Array] | None = None
         self._frame_seq = 0
         self._reference: DepthFrame | None = None
 
@@ -258,8 +259,11 @@ class World:
     # ------------------------------------------------------------------ contact physics
 
     def _finger_state(self, t: float) -> tuple[Array, float]:
-        flex, _ = self.joints.flex_at(t, self._force)
-        return flex, self.joints.preshape_at(t)
+        key = (t, self.scene, self.state, self.arm.seq, self.joints.generation)
+        if self._flex_cache is None or self._flex_cache[0] != key:
+            flex, stalled = self.joints.flex_at(t, self._force)
+            self._flex_cache = (key, flex, stalled)
+        return self._flex_cache[1].copy(), self.joints.preshape_at(t)
 
     def _penetration(self, pts: Array, t: float) -> tuple[Array, Array, Array]:
         lp = self.lettuce_pose(t)
@@ -277,8 +281,14 @@ class World:
         pos, rot = self.arm.pose_at(t)
         pts = self.geometry.finger_points(finger, pos, rot, flex, self.joints.preshape_at(t))
         depth, _, u = self._penetration(pts, t)
-        p = self.lettuce.stiffness_at(u) * depth
+        p = self._pressure_of(self.lettuce.stiffness_at(u), depth)
         return float(p.sum() * self.cfg.tactile.newton_per_count)
+
+    def _pressure_of(self, k: Array, depth: Array) -> Array:
+        # Leaves compact as they are squeezed: the body stiffens with depth (doubles at
+        # compaction_depth), so a long close saturates the sensors and stalls the finger.
+        d = np.clip(depth, 0.0, None)
+        return np.asarray(k * d * (1.0 + d / self.cfg.tactile.compaction_depth))
 
     def true_pressure(self, t: float | None = None) -> tuple[Array, Array, Array]:
         """(true pressure (3,9) counts before noise/saturation, outward normals, local u)."""
@@ -334,7 +344,7 @@ class World:
                         delta = 0.5 * (lo + hi)
                 d = d + delta * proj
                 slide = delta * e3  # the body moved by δ along e
-            p = k * np.clip(d, 0.0, None)
+            p = self._pressure_of(k, d)
             out = (p, n, u, slide)
         self._contact_cache = (key, out)
         return out
@@ -377,7 +387,10 @@ class World:
         lean = self.geometry.splay - flex
         push = (np.sin(lean)[:, None] * rot[:, 2][None, :]
                 + np.cos(lean)[:, None] * self.geometry.closing_dirs(rot, pre))
-        depth = p / np.maximum(lt.stiffness_at(u), 1e-9)
+        kk = np.maximum(lt.stiffness_at(u), 1e-9)
+        cd = tc.compaction_depth
+        # invert p = k·d·(1 + d/cd) for the depth d
+        depth = 0.5 * cd * (np.sqrt(1.0 + 4.0 * p / (kk * cd)) - 1.0)
         n_eff = n - (depth / tc.embed_depth)[..., None] * push[:, None, :]
         n_eff /= np.maximum(np.linalg.norm(n_eff, axis=-1, keepdims=True), 1e-12)
         nz = np.clip(n_eff[..., 2], -1.0, 1.0)
@@ -519,7 +532,9 @@ class World:
             k, i = f.saturated_sensor
             raw[k, i] = tc.saturation
             contact[k, i] = True
-        flex, stalled = self.joints.flex_at(t, self._force)
+        flex, _ = self._finger_state(t)
+        assert self._flex_cache is not None
+        stalled = self._flex_cache[2]
         closing = self.joints.closing(t) and not bool(np.all(stalled))
         return TactileSample(stamp=float(t), seq=int(seq), pressure=raw.astype(np.float32),
                              contact=contact, flex=flex.astype(np.float32),

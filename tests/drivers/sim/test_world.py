@@ -1,0 +1,176 @@
+"""The shared world: config validation, rendering geometry, determinism, scene outcome."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from cellctl.clock import FakeClock
+from cellctl.errors import ConfigError
+from drivers.sim.config import WorldConfig
+from drivers.sim.lettuce import LettucePose
+from drivers.sim.teacher import SimTeacher, execute_plan
+from drivers.sim.world import World
+
+
+def make(seed: int = 3, **kw: object) -> World:
+    return World(WorldConfig(seed=seed, **kw), FakeClock())  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(("options", "field"), [
+    ({"seed": -1}, "sim.seed"),
+    ({"n_lettuces": 0}, "sim.n_lettuces"),
+    ({"batch": "other"}, "sim.batch"),
+    ({"pick_area": [700, 400, -250, 150]}, "sim.pick_area"),
+    ({"place_radius": 0}, "sim.place_radius"),
+    ({"lettuce": {"length": [300, 200]}}, "sim.lettuce.length"),
+    ({"lettuce": {"bogus": 1}}, "sim.lettuce.bogus"),
+    ({"tactile": {"saturation": "high"}}, "sim.tactile.saturation"),
+    ({"tactile": {"period": 0}}, "sim.tactile.period"),
+    ({"arm": {"max_speed": -5}}, "sim.arm.max_speed"),
+    ({"noise": {"dropout": 0.9}}, "sim.noise"),
+    ({"nope": 1}, "sim.nope"),
+])
+def test_bad_config_names_the_field(options: dict, field: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        World.from_options(options, FakeClock())
+    assert err.value.context["field"] == field
+
+
+def test_from_options_builds_batches_with_separate_seeds() -> None:
+    w = World.from_options({"seed": 1, "n_lettuces": 5, "test_n_lettuces": 4,
+                            "lettuce": {"length": [200, 210]}}, FakeClock())
+    assert len(w.batches["teach"]) == 5 and len(w.batches["test"]) == 4
+    assert all(200 <= lt.length <= 210 for lt in w.batch)
+    assert {lt.length for lt in w.batches["teach"]}.isdisjoint(
+        {lt.length for lt in w.batches["test"]})
+    w.use_batch("test")
+    assert w.new_scene().batch == "test"
+    with pytest.raises(ConfigError):
+        w.use_batch("unseen")
+
+
+def test_lettuce_shape_root_end_taller_narrower_stiffer() -> None:
+    w = make()
+    for lt in w.batch:
+        u = 0.6 * lt.a
+        assert lt.top_at(u) > lt.top_at(-u)
+        assert lt.half_width_at(u) < lt.half_width_at(-u)
+        assert lt.stiffness_at(np.array([u]))[0] > lt.stiffness_at(np.array([-u]))[0]
+        assert lt.com_u > 0  # denser core: centre of mass toward the root
+        assert 170 <= lt.length <= 320 and lt.height * 1.0001 >= 70
+        assert 0.05 < lt.mass < 2.0
+
+
+def test_depth_footprint_centre_projects_where_truth_says() -> None:
+    w = make(seed=5)
+    for _ in range(4):
+        tr = w.new_scene()
+        depth = w.ideal_depth()
+        table = w.renderer.rays.t_table
+        height = table - depth
+        v, u = np.nonzero(height > 5.0)
+        assert u.size > 500
+        # back-project the mask pixels to the table plane; their centroid ~ the footprint's
+        pts = w.camera.pixel_to_base(u.astype(float), v.astype(float), table[v, u])
+        c = pts[:, :2].mean(axis=0)
+        assert np.hypot(*(c - tr.centre[:2])) < 0.12 * tr.length
+        # the highest point has about the head's height
+        assert abs(height.max() - tr.height) < 0.1 * tr.height
+        # and the major axis of the mask follows θ (mod π)
+        d = pts[:, :2] - c
+        _evals, evecs = np.linalg.eigh(d.T @ d)
+        ax = evecs[:, 1]
+        ang = abs(np.arctan2(ax[1], ax[0]) - tr.theta) % np.pi
+        assert min(ang, np.pi - ang) < 0.25
+
+
+def test_noisy_frame_and_reference_agree_on_the_table() -> None:
+    w = make()
+    w.new_scene()
+    frame, ref = w.capture(), w.reference()
+    frame.validate()
+    assert frame.depth.shape == (424, 512) and frame.depth.dtype == np.uint16
+    assert ref.reference and ref.seq == 0
+    valid = (frame.depth > 0) & (ref.depth > 0)
+    assert 0.9 < valid.mean() < 1.0  # some invalid pixels, most valid
+    diff = ref.depth.astype(float) - frame.depth.astype(float)
+    assert abs(np.median(diff[valid])) <= 1.0  # the table is where the reference says
+    assert not np.array_equal(frame.depth, ref.depth)  # each with its own noise
+    img = cv2.imdecode(frame.color_jpeg, cv2.IMREAD_COLOR)
+    assert img is not None
+    assert img.shape == (540, 960, 3)
+    b, g, r = (img[..., i].astype(int) for i in range(3))
+    assert ((g > r + 30) & (g > b + 30)).mean() > 0.01  # a green head on a grey table
+    nocolor = w.capture(color=False)
+    assert nocolor.color_jpeg.size == 0 and nocolor.seq == frame.seq + 1
+
+
+def test_gripper_occludes_only_over_the_table() -> None:
+    w = make()
+    w.new_scene(pose=LettucePose(650.0, 100.0, 0.0))
+    at_home = w.ideal_depth(0.0)
+    home_top = w.arm.home_position + np.array([0.0, 0.0, 140.0])
+    u, v = w.camera.project(w.camera.base_to_camera(home_top))
+    assert at_home[int(v), int(u)] == pytest.approx(w.renderer.rays.t_table[int(v), int(u)])
+    pos = np.array([500.0, -150.0, 300.0])
+    m = w.move(pos, w.arm.home_rotation, 1000.0, 0.0)
+    over = w.ideal_depth(m.arrival)
+    u, v = w.camera.project(w.camera.base_to_camera(pos + np.array([0.0, 0.0, 140.0])))
+    assert over[int(v), int(u)] == pytest.approx(1100 - 440.0, abs=2.0)
+
+
+def test_same_seed_same_frames_and_tactile_streams() -> None:
+    def run(seed: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        w = make(seed=seed)
+        teacher = SimTeacher(seed=1)
+        frames, tactile = [], []
+        for _ in range(2):
+            tr = w.new_scene(t=0.0)
+            frames.append(w.capture(0.0).depth)
+            plan = teacher.plan(tr)
+            w.hand_position(np.full(3, plan.f), plan.pre, 0.0)
+            w.move(plan.position, plan.rotation, 1000.0, 0.0)
+            w.hand_velocity(np.full(3, 0.5), 2.0)
+            for k in range(80, 160):
+                tactile.append(w.hand_sample(k * 0.025, k).pressure)
+            frames.append(w.capture(4.0).depth)
+        return frames, tactile
+
+    f1, t1 = run(4)
+    f2, t2 = run(4)
+    f3, _t3 = run(5)
+    assert all(np.array_equal(a, b) for a, b in zip(f1, f2, strict=True))
+    assert all(np.array_equal(a, b) for a, b in zip(t1, t2, strict=True))
+    assert max(float(np.abs(a).max()) for a in t1) > 10  # the stream saw contact
+    assert not all(np.array_equal(a, b) for a, b in zip(f1, f3, strict=True))
+
+
+def test_good_cycle_moves_the_head_to_the_place_area() -> None:
+    w = make(seed=2)
+    teacher = SimTeacher(seed=2, inconsistent_share=0.0)
+    for _ in range(6):
+        tr = w.new_scene(t=0.0)
+        ex = execute_plan(w, teacher.plan(tr), t0=0.0)
+        if ex.success:
+            break
+    else:
+        pytest.fail("no successful cycle in 6 consistent demonstrations")
+    after = ex.truth
+    assert after.state == "placed" and not after.bruised
+    assert np.hypot(*(after.centre[:2] - w.cfg.place_point[:2])) < w.cfg.place_radius
+    height = w.renderer.rays.t_table - w.ideal_depth(ex.t_end)
+    pts_mask = height > 5.0
+    v, u = np.nonzero(pts_mask)
+    xy = w.camera.pixel_to_base(u.astype(float), v.astype(float),
+                                w.renderer.rays.t_table[v, u])[:, :2]
+    x0, x1, y0, y1 = w.cfg.pick_area
+    in_pick = (xy[:, 0] > x0) & (xy[:, 0] < x1) & (xy[:, 1] > y0) & (xy[:, 1] < y1 - 60)
+    assert in_pick.sum() < 50  # gone from the pick area
+    assert np.hypot(*(xy.mean(axis=0) - w.cfg.place_point[:2])) < 120  # lying at the place
+
+
+def test_truth_needs_a_scene() -> None:
+    with pytest.raises(ConfigError, match="new_scene"):
+        _ = make().truth
