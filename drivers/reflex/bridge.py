@@ -66,10 +66,13 @@ class BridgeConfig:
     precurl_timeout: float = 1.5
     # s (bridge clock): no sample for this long during a close → stop the hand and fail the close
     stall_timeout: float = 0.2
+    # s (bridge clock) of unbroken read failures after which the bridge gives up: the node goes
+    # down (liveliness token withdrawn) and systemd restarts it, instead of lingering "alive"
+    read_fail_limit: float = 5.0
 
     def __post_init__(self) -> None:
         for name in ("contact_level", "ceiling_lookahead", "saturation", "precurl_tolerance",
-                     "precurl_timeout", "stall_timeout"):
+                     "precurl_timeout", "stall_timeout", "read_fail_limit"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
                 raise ConfigError(f"hand.node.{name} must be a number >= 0, got {v!r}",
@@ -346,20 +349,35 @@ class Bridge:
 
     async def run(self) -> None:
         """Read samples forever; decide and act on each before publishing it."""
+        failing_since: float | None = None
+        failures = 0
         while True:
             try:
                 s = await self.hand.read()
             except asyncio.CancelledError:
                 raise
             except Exception as err:
-                self._log.error("hand_read_failed", error=str(err))
+                now = self.clock.now()
+                if failing_since is None:
+                    failing_since = now
+                failures += 1
+                if failures == 1 or failures % 40 == 0:  # ~once a second, not 40 lines/s
+                    self._log.error("hand_read_failed", error=str(err), failures=failures)
                 run = self._run
                 if run is not None and not run.stopped:
                     await self._safe_stop()
                     run.fail(DeviceError(f"hand stopped sending samples during a close: {err}",
                                          device="hand"))
+                if now - failing_since >= self.cfg.read_fail_limit:
+                    raise DeviceError(
+                        f"the hand has not delivered a sample for {now - failing_since:.1f} s "
+                        f"({failures} failed reads, last: {err}); the bridge gives up so its "
+                        "node goes down and is restarted", device="hand") from err
                 await self.clock.sleep(self.hand.period)
                 continue
+            if failing_since is not None:
+                self._log.info("hand_read_recovered", failures=failures)
+                failing_since, failures = None, 0
             self.last_sample_time = self.clock.now()
             self.latest = s
             run = self._run

@@ -362,3 +362,39 @@ async def test_a_bridge_running_behind_predicts_the_ceiling_further_ahead(behind
     assert (result.reason, result.seq) == ("ceiling", expect)
     if behind >= 0.05:
         assert expect < next(i for i in range(1, N) if mx[i] + (mx[i] - mx[i - 1]) >= 75.0)
+
+
+class FailingHand(ScriptedHand):
+    """Good samples, then reads that raise (a hand unplugged), optionally recovering."""
+
+    def __init__(self, good: int, bad: int) -> None:
+        super().__init__(QUIET)
+        self.good, self.bad, self.calls = good, bad, 0
+
+    async def read(self) -> TactileSample:
+        self.calls += 1
+        if self.good < self.calls <= self.good + self.bad:
+            await asyncio.sleep(0)
+            raise DeviceError("hand_state timed out", device="hand")
+        return await super().read()
+
+
+@pytest.mark.parametrize(("bad", "gives_up"), [(400, True), (20, False)])
+async def test_unbroken_read_failures_end_the_loop_and_recovery_resets(
+        bad: int, gives_up: bool) -> None:
+    clock = FakeClock()
+    hand = FailingHand(good=3, bad=bad)
+    bridge = Bridge(hand, clock, BridgeConfig(read_fail_limit=1.0))
+    loop = asyncio.create_task(bridge.run())
+    for _ in range(200):  # 1 s of failures at one read per 25 ms period
+        await clock.advance(0.025)
+        if loop.done():
+            break
+    if gives_up:
+        assert loop.done()
+        with pytest.raises(DeviceError, match="gives up"):
+            await loop
+    else:
+        assert not loop.done() and bridge.latest is not None
+        assert bridge.latest.seq > 3  # samples flow again after the 20 failed reads
+        loop.cancel()
