@@ -125,8 +125,9 @@ class LayoutSettings:
     pregrasp_height: float = 120.0
     # lift p this far up (+z, mm) before carrying, so the lettuce clears its neighbours
     lift_height: float = 150.0
-    # release the lettuce this far above the place point (mm)
-    place_height: float = 60.0
+    # release with the lettuce's bottom this far above the place point (mm): the TCP goes to
+    # place z + grasp height p_z + this, since the held lettuce hangs p_z below the palm
+    place_height: float = 30.0
     # verify: the lettuce counts as still in the pick area if an object lies within this many
     # mm of where it was (the state's x_a, y_a), so a newly arrived lettuce elsewhere is not it
     pick_radius: float = 90.0

@@ -880,9 +880,10 @@ class Supervisor:
         lay, s = self.settings.layout, self.settings.supervisor
         r = np.asarray(a.rotation, dtype=float)
         pp = np.asarray(lay.place_point, dtype=float)
-        above = pp + _up(lay.place_height + lay.lift_height)
+        release = pp + _up(float(a.position[2]) + lay.place_height)
+        above = release + _up(lay.lift_height)
         await self._move(above, r, s.carry_speed, linear=False)
-        await self._move(pp + _up(lay.place_height), r, s.approach_speed, linear=True)
+        await self._move(release, r, s.approach_speed, linear=True)
         await self._call("hand", self.hand.open())
         await self._move(above, r, s.approach_speed, linear=True)
         await self._go_home()

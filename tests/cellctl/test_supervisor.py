@@ -57,6 +57,9 @@ async def test_cycles_succeed_and_count(rig: Rig, sup: Supervisor) -> None:
     assert list(home.position) == [350.0, 100.0, 450.0]  # sent home before the first capture
     assert not pre.linear and down.linear
     assert pre.position[2] - down.position[2] == pytest.approx(120.0)
+    # release: the held lettuce hangs p_z (40 mm) below the palm; its bottom 30 mm up
+    release = rig.arm.moves[5]
+    assert release.linear and list(release.position) == pytest.approx([550.0, 480.0, 70.0])
     assert rig.arm.stops == 0 and rig.hand.stops == 0
 
 
