@@ -13,7 +13,7 @@ import zenoh
 
 from cellctl.bus import PRIO_BULK
 from cellctl.clock import Clock
-from cellctl.errors import ConfigError
+from cellctl.errors import CellError, ConfigError
 from cellctl.keys import Keys
 from drivers.base import Camera
 from drivers.messages import CaptureRequest, DepthFrame
@@ -75,10 +75,21 @@ class CameraNode(Node):
 
     async def _stream(self) -> None:
         period = 1.0 / self.cfg.stream_rate
+        misses = 0
         while True:
             t0 = self.clock.now()
-            async with self._lock:
-                frame = await self.camera.capture(color=self.cfg.stream_color)
-            self._pub.put(frame.encode())
-            self.streamed += 1
+            try:
+                async with self._lock:
+                    frame = await self.camera.capture(color=self.cfg.stream_color)
+            except CellError as err:
+                # a missed frame is the receiver's staleness to judge; the node keeps serving
+                misses += 1
+                if misses == 1 or misses % 50 == 0:
+                    self.log.warning("stream_frame_missed", error=err.message, misses=misses)
+            else:
+                if misses:
+                    self.log.info("stream_recovered", misses=misses)
+                    misses = 0
+                self._pub.put(frame.encode())
+                self.streamed += 1
             await self.clock.sleep(max(0.0, period - (self.clock.now() - t0)))

@@ -543,3 +543,28 @@ async def test_auto_scene_places_a_new_head_after_the_verification_capture() -> 
     await cam.capture()
     await cam.capture()
     assert world.scene == 2
+
+
+async def test_camera_stream_survives_missed_frames() -> None:
+    from cellctl.bus import Inbox
+    from cellctl.errors import DeviceTimeout
+
+    clock = WallClock()
+
+    class FlakyCamera(FakeCamera):
+        async def capture(self, color: bool = True) -> Any:
+            self.captures += 1
+            if 2 <= self.captures <= 4:
+                raise DeviceTimeout("no frame", device="camera")
+            return await super().capture(color)
+
+    cam = FlakyCamera(clock)
+    cfg = CameraNodeConfig(stream_rate=20.0)
+    async with running(lambda s: [CameraNode(s, Keys("t"), cam, clock, cfg)],
+                       expect=["camera"]) as (client, nodes):
+        stream = Inbox(client, "cell/t/camera/depth", maxsize=64)
+        await asyncio.sleep(0.6)
+        frame = await CameraClient(client, Keys("t")).capture()
+        got = stream.queue.qsize()
+        assert not nodes[0].failed.is_set()
+    assert cam.captures >= 8 and got >= 3 and frame.depth.shape == (424, 512)
