@@ -739,6 +739,9 @@ class Supervisor:
             raise ProtectiveStop(f"the arm reports {st.fault}; clear the cause, then reset",
                                  device="arm", fault=st.fault)
         self._arm_state = st
+        if self.recorder is not None:  # the 3-D view follows the TCP move by move
+            self.recorder.transforms(self.camera_model.base_from_camera, st.position,
+                                     st.rotation)
         return st
 
     async def _capture(self) -> str:

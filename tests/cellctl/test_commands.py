@@ -192,3 +192,31 @@ async def test_cli_verbs_against_a_running_cell(bus: tuple[Any, Any],
                         if ln.startswith('{"ok"'))
             st = json.loads(line)
             assert st["status"]["successes"] == 1 and st["sender"] == "op"
+
+
+async def test_serve_runs_until_stopped_and_answers_commands() -> None:
+    from cellctl.supervisor import serve
+
+    a, b = loopback_pair()
+    rig = Rig("srv1")
+    rig.config.bus = a
+    rig.settings.recorder.enabled = False
+    stop = asyncio.Event()
+    task = asyncio.create_task(serve(rig.config, rig.policy, stop=stop, clock=FakeClock(),
+                                     **rig.kwargs()))
+    rig.presence.all()
+    await asyncio.sleep(0.3)  # serve opens the listening session first
+    assert not task.done(), task.exception()
+    with open_session(b) as op:
+        await asyncio.sleep(0.3)
+        r = await ask(op, "srv1", "start", cycles=1)
+        assert r.ok
+        for _ in range(50):
+            st = await ask(op, "srv1", "status")
+            if st.state == "idle":
+                break
+            await asyncio.sleep(0.05)
+        assert st.status["successes"] == 1
+    stop.set()
+    final = await asyncio.wait_for(task, 10)
+    assert final["state"] == "idle" and final["cycle_count"] == 1

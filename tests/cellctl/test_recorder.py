@@ -193,3 +193,29 @@ def test_shipped_foxglove_layout_matches_the_recorded_topics() -> None:
     used = set(re.findall(r'"(/[a-z_/]+)', shipped))
     assert used and used <= set(TOPICS), used - set(TOPICS)
     assert {"/camera/depth", "/hand/tactile", "/cell/cycle", "/ctl/command", "/scene"} <= used
+
+
+async def test_build_records_per_cell_with_config_metadata_and_no_password(tmp_path: Path
+                                                                           ) -> None:
+    from cellctl.bus import BusConfig
+    from cellctl.supervisor import build, recording_dir
+
+    rig = Rig("b7")
+    rig.config.cell.data_dir = str(tmp_path)
+    rig.config.bus = BusConfig(user="supervisor", password="s3cret")
+    kw = rig.kwargs()
+    kw.pop("settings")
+    sup = build(rig.config, None, rig.policy, clock=FakeClock(), run_id="r1", **kw)
+    assert recording_dir(rig.config, sup.settings) == tmp_path / "b7" / "recordings"
+    async with sup:
+        rig.presence.all()
+        await asyncio.sleep(0.01)
+        await sup.start(cycles=1)
+        assert await sup.wait_resting(5) == "idle"
+    assert sup.recorder is not None
+    (path,) = sup.recorder.files
+    assert path.parent == tmp_path / "b7" / "recordings"
+    _, _, meta = read_index(path)
+    cfg = json.loads(meta["config"]["config"])
+    assert cfg["cell"]["cell_id"] == "b7" and cfg["bus"]["password"] == "***"
+    assert "s3cret" not in path.read_bytes().decode("latin-1")
