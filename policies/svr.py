@@ -32,7 +32,7 @@ import warnings
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -231,6 +231,8 @@ def grid_search(x: Array, y: Array, groups: NDArray[np.int64], options: GridOpti
 class FittedSVR:
     """17 fitted ε-SVRs reduced to arrays (standardised space), ready for fused inference."""
 
+    CHUNK: ClassVar[int] = 4096  # states per batch in predict()
+
     support_vectors: Array  # (m, 12) union of every output's support vectors
     dual_coef: Array  # (m, n_out); zero where a row is not a support vector of that output
     intercept: Array  # (n_out,) = −b_k of eq. (5)
@@ -261,6 +263,9 @@ class FittedSVR:
         """Eq. (5) fused: squared distances of the states to the union of all support vectors
         once, one exp per distinct γ, then one matrix product for that γ's outputs."""
         z = np.atleast_2d(np.asarray(z, dtype=float))
+        if len(z) > self.CHUNK:  # bound memory: (chunk × n_sv) distance matrices
+            return np.vstack([self.predict(z[i:i + self.CHUNK])
+                              for i in range(0, len(z), self.CHUNK)])
         out = np.broadcast_to(self.intercept, (len(z), len(self.intercept))).copy()
         if not self._prepared:
             return out

@@ -98,3 +98,11 @@ def test_constant_output_predicts_the_constant(data) -> None:
 def test_grid_options_validate(field: str, value) -> None:
     with pytest.raises(ValueError, match=field):
         GridOptions(**{field: value})
+
+
+def test_fused_predict_in_chunks_equals_one_batch(data, monkeypatch) -> None:
+    x, y, _ = data
+    fused, _ = fit(x, y[:, :4], np.full(4, 10.0), np.full(4, 0.1), 0.1)
+    whole = fused.predict(x)
+    monkeypatch.setattr(type(fused), "CHUNK", 7)
+    np.testing.assert_allclose(fused.predict(x), whole, atol=1e-12)
