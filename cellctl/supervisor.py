@@ -304,6 +304,10 @@ class Supervisor:
             self.recorder.set_metadata("cellctl", {
                 "model_checksum": str(getattr(self.policy, "checksum", "")),
                 "cell_id": self.keys.cell_id})
+            if "config" not in self.recorder.metadata:
+                from cellctl.recorder import config_metadata
+
+                self.recorder.set_metadata("config", config_metadata(self.config))
             if self.recorder.path is None:
                 self.recorder.open()
         critical = [asyncio.create_task(c) for c in (self._runner(), self._presence_loop(),

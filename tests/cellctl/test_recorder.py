@@ -64,6 +64,7 @@ async def test_short_run_is_indexed_with_foxglove_schemas(tmp_path: Path) -> Non
     assert meta["cellctl"]["model_checksum"] == "fake-0001"
     assert meta["cellctl"]["cell_id"] == "rec1"
     assert "python" in meta["versions"] and "mcap" in meta["versions"]
+    assert json.loads(meta["config"]["config"])["cell"]["cell_id"] == "rec1"
     s = summarize(path)
     assert s["intact"] and s["cycles"] == 2 and s["outcomes"] == {"success": 2}
     assert set(s["phases"]) >= {"capture", "predict", "approach", "close_until_threshold",
