@@ -12,7 +12,9 @@ Layout of ``MODEL_DIR``::
 Loading verifies every checksum before anything is parsed, and ``np.load(allow_pickle=False)``
 refuses object arrays, so a model directory can never execute code. Writing is atomic: everything
 goes into a temporary sibling directory which is renamed into place only when complete; an
-existing model is moved aside first and deleted only after the new one is in place.
+existing model is moved aside first (``.NAME.old-*``) and deleted only after the new one is in
+place. Only a kill between those two renames can leave no model at the path; loading then names
+the set-aside previous model.
 """
 
 from __future__ import annotations
@@ -145,6 +147,13 @@ def read_model(model_dir: str | os.PathLike[str]
     d = Path(model_dir)
     retrain = "retrain with `cellctl train` or re-copy the model directory"
     if not d.is_dir():
+        # A kill in the microseconds between moving the old model aside and moving the new one
+        # in leaves the previous model here; say so rather than just "missing".
+        aside = sorted(d.parent.glob(f".{d.name}.old-*")) if d.parent.is_dir() else []
+        if aside:
+            raise PolicyError(
+                f"model directory {d} does not exist, but an interrupted training left the "
+                f"previous model at {aside[-1]}; rename it to {d} or retrain", path=str(d))
         raise PolicyError(f"model directory {d} does not exist; {retrain}", path=str(d))
     try:
         sums = json.loads((d / CHECKSUMS).read_text(encoding="utf-8"))

@@ -138,3 +138,9 @@ def test_refuses_to_replace_a_foreign_directory(model: Path, tmp_path: Path) -> 
     with pytest.raises(PolicyError, match="not a cellctl model"):
         artifact.write_model(tmp_path / "docs", arrays, meta, report)
     assert (tmp_path / "docs" / "thesis.txt").read_text() == "precious"
+
+
+def test_missing_model_names_a_set_aside_previous_one(model: Path, tmp_path: Path) -> None:
+    shutil.copytree(model, tmp_path / ".model.old-abc123")
+    with pytest.raises(PolicyError, match=r"previous model at .*\.model\.old-abc123"):
+        Policy.load(tmp_path / "model")
