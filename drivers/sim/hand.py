@@ -115,18 +115,35 @@ class HandJoints:
     flex: list[_Joint] = field(default_factory=lambda: [_Joint() for _ in range(N_FINGERS)])
     pre: _Joint = field(default_factory=lambda: _Joint(lo=0.0, hi=PRESHAPE_MAX))
     generation: int = 0  # bumped on every command (invalidates cached contact states)
+    # per finger: (key, flex checked free of stall up to, stall flex or None)
+    _memo: list[tuple[object, float, float | None]] = field(
+        default_factory=lambda: [(None, 0.0, None) for _ in range(N_FINGERS)])
 
-    def flex_at(self, t: float, force: ForceFn) -> tuple[Array, Array]:
-        """Flex of each finger at ``t`` and whether it is stalled against the body."""
+    def flex_at(self, t: float, force: ForceFn, static_key: object = None
+                ) -> tuple[Array, Array]:
+        """Flex of each finger at ``t`` and whether it is stalled against the body.
+
+        ``static_key`` (not None) says the geometry the force depends on does not change with
+        time under this key (arm at rest): then the sweep already checked is not walked again.
+        """
         out = np.zeros(N_FINGERS)
         stalled = np.zeros(N_FINGERS, bool)
         for k, j in enumerate(self.flex):
             q = j.free(t)
             if q > j.q0 + 1e-9:
+                start = j.q0
+                memo = self._memo[k]
+                key = (static_key, self.generation)
+                if static_key is not None and memo[0] == key:
+                    if memo[2] is not None and q >= memo[2]:
+                        out[k], stalled[k] = memo[2], True
+                        continue
+                    start = max(j.q0, min(memo[1], q))
                 # Walk the sweep in small steps so a finger cannot pass through the body
                 # between two evaluations; bisect the step where the force reaches the stall.
-                grid = np.append(np.arange(j.q0, q, STALL_STEP), q)
-                prev = j.q0
+                grid = np.append(np.arange(start, q, STALL_STEP), q)
+                prev = start
+                stall_q = None
                 for g in grid:
                     if force(k, float(g), t) >= self.stall_force:
                         lo, hi = prev, float(g)
@@ -141,8 +158,11 @@ class HandJoints:
                                     lo = mid
                             q = lo
                         stalled[k] = True
+                        stall_q = q
                         break
                     prev = float(g)
+                if static_key is not None:
+                    self._memo[k] = (key, q, stall_q)
             out[k] = q
         return out, stalled
 

@@ -261,7 +261,8 @@ class World:
     def _finger_state(self, t: float) -> tuple[Array, float]:
         key = (t, self.scene, self.state, self.arm.seq, self.joints.generation)
         if self._flex_cache is None or self._flex_cache[0] != key:
-            flex, stalled = self.joints.flex_at(t, self._force)
+            static = None if self.arm.moving(t) else (self.scene, self.state, self.arm.seq)
+            flex, stalled = self.joints.flex_at(t, self._force, static)
             self._flex_cache = (key, flex, stalled)
         return self._flex_cache[1].copy(), self.joints.preshape_at(t)
 
