@@ -149,11 +149,22 @@ class Node(abc.ABC):
     async def __aexit__(self, *exc: object) -> None:
         await self._teardown()
 
+    async def halt(self) -> None:  # noqa: B027 - optional hook
+        """Bring motion to rest before the node goes down (nobody would supervise it)."""
+
     async def _teardown(self) -> None:
         # the token goes first: the supervisor must stop relying on us before we stop serving
         with contextlib.suppress(Exception):
             self._stack.close()
+        if self._started:
+            try:
+                await self.halt()
+            except Exception as err:
+                self.log.error("halt_on_shutdown_failed", error=str(err))
         tasks = list(self._tasks)
+        # queries still being served (a move, a close) end with the node
+        for svc in self._services:
+            tasks.extend(getattr(svc, "_tasks", ()))
         for t in tasks:
             t.cancel()
         for t in tasks:

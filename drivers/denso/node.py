@@ -65,6 +65,10 @@ class ArmNode(Node):
         self.service("reset", self._reset)
         self.spawn(self._state_loop(), "state")
 
+    async def halt(self) -> None:
+        if self.arm.state().moving:
+            await self.arm.stop()
+
     async def _move(self, payload: bytes | None) -> ArmState:
         cmd = decode_payload(payload, MoveCommand, "arm/cmd/move")
         self.log.info("move", position=[round(v, 1) for v in cmd.position.tolist()],

@@ -42,6 +42,10 @@ class HandNode(Node):
         self.service("hand", self._command)
         self.spawn(self.bridge.run(), "bridge")
 
+    async def halt(self) -> None:
+        if self.bridge.closing:
+            await self.bridge.stop()
+
     def _on_sample(self, s: TactileSample) -> None:
         self._tactile.put(s.encode())
         self.published += 1

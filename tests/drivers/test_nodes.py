@@ -568,3 +568,34 @@ async def test_camera_stream_survives_missed_frames() -> None:
         got = stream.queue.qsize()
         assert not nodes[0].failed.is_set()
     assert cam.captures >= 8 and got >= 3 and frame.depth.shape == (424, 512)
+
+
+async def test_shutdown_mid_close_and_mid_move_brings_motion_to_rest() -> None:
+    clock = WallClock()
+    hand = PhysHand(clock=clock, contact_at=(3.0, 3.0, 3.0))  # never touches
+    arm = FakeArm(clock)
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    stop = asyncio.Event()
+    task = asyncio.create_task(serve(BusConfig(listen=[ep]), lambda s: [
+        HandNode(s, Keys("t"), hand, clock), ArmNode(s, Keys("t"), arm, clock)], stop))
+    with open_session(BusConfig(connect=[ep])) as client:
+        watch = Liveliness(client, "cell/t/*/alive")
+        for _ in range(2):
+            await asyncio.wait_for(watch.queue.get(), 5)
+        await asyncio.sleep(0.1)
+        k = Keys("t")
+        closing = asyncio.create_task(HandClient(client, k).close_until(
+            CloseCommand(np.array([15.0, 15.0, 15.0]), ceiling=60.0, speed=0.2, timeout=10.0),
+            timeout=3.0))
+        moving = asyncio.create_task(ArmClient(client, k).move(move(150.0, speed=50.0),
+                                                               timeout=3.0))
+        await asyncio.sleep(0.4)
+        assert arm.moving and any(e[0] == "velocity" for e in hand.events)
+        stop.set()
+        await asyncio.wait_for(task, 5)
+        for pending in (closing, moving):
+            with pytest.raises(DeviceError):
+                await asyncio.wait_for(pending, 5)
+    kinds = [e[0] for e in hand.events if e[0] != "read"]
+    assert kinds[-1] == "stop"  # the last word to the hand was stop
+    assert not arm.moving and arm.position[2] > 150.0 and hand.closed and arm.closed
