@@ -144,10 +144,12 @@ def bench_algorithm1(n_demos: int, jobs: int) -> dict:
     for g, row in zip(hp["gamma_grid"], cells, strict=True):
         print(f"     γ={g:<6}" + "".join(f"{v:7.2f}" for v in row))
     for name in ("consistent_only", "including_inconsistent"):
-        g = report["table_i"][name]["groups"]
+        t = report["table_i"][name]
         print(f"   R² {name:<24}" + "  ".join(
-            f"{k} {v['r2_mean']:.3f}±{v['r2_std']:.3f}" for k, v in g.items()
-            if v["r2_mean"] is not None))
+            f"{k} {v['r2_mean']:.3f}±{v['r2_std']:.3f}" for k, v in t["groups"].items()
+            if v["r2_mean"] is not None)
+            + f"  | Table I row {t['overall']['r2_mean']:.3f}±{t['overall']['r2_std']:.3f}"
+            f", orientation error median {t['orientation_error_deg']['median']:.1f}°")
     return report
 
 

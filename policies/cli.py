@@ -86,6 +86,9 @@ def train_cmd(
         fmt = (lambda x: "n/a" if x is None else f"{x:.3f}")  # noqa: E731
         typer.echo(f"  R² {g:<12} consistent-only {fmt(v['r2_mean'])} ± {fmt(v['r2_std'])}"
                    f"   including-inconsistent {fmt(inc.get('r2_mean'))}")
+    oe = t1["consistent_only"]["orientation_error_deg"]
+    typer.echo(f"  grasp orientation error (validation) median {oe['median']:.1f}°, "
+               f"90 % {oe['p90']:.1f}°")
 
 
 def predict_cmd(

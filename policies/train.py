@@ -32,6 +32,7 @@ import sklearn
 from numpy.typing import NDArray
 
 from cellctl.errors import DataError, PolicyError
+from cellctl.geometry import rotation_angle_between, rotation_from_d
 from policies import artifact
 from policies.augment import AugmentOptions, augment
 from policies.columns import ACTION_COLUMNS, ACTION_GROUPS, STATE_COLUMNS
@@ -105,7 +106,17 @@ def r2_table(y_true: Array, y_pred: Array) -> dict[str, Any]:
              if (v := by_name[n]) is not None]
     overall = {"r2_mean": float(np.mean(paper)) if paper else None,
                "r2_std": float(np.std(paper)) if paper else None, "n_columns": len(paper)}
-    return {"groups": groups, "overall": overall, "columns": by_name}
+    # R² of near-constant jitter columns (d1_x, d1_y, d2_z, ...) is noise; the rebuilt grasp's
+    # angular error says what orientation accuracy means for the cell
+    ang = [rotation_angle_between(rotation_from_d(t[3:6], t[6:9], t[9:12]),
+                                  rotation_from_d(p[3:6], p[6:9], p[9:12]))
+           for t, p in zip(y_true, y_pred, strict=True)]
+    err = np.degrees(np.asarray(ang)) if ang else np.zeros(1)
+    return {"groups": groups, "overall": overall, "columns": by_name,
+            "orientation_error_deg": {"median": float(np.median(err)),
+                                      "p90": float(np.percentile(err, 90))},
+            "position_error_mm": {"median": float(np.median(np.linalg.norm(
+                y_true[:, 0:3] - y_pred[:, 0:3], axis=1))) if len(y_true) else 0.0}}
 
 
 @dataclass
