@@ -41,15 +41,21 @@ from tests.cellctl.supervisor_fakes import Rig, Tactile
 
 
 class Probe:
-    def __init__(self) -> None:
+    def __init__(self, state: Any = None) -> None:
         self.lags: list[float] = []
+        self.close_lags: list[float] = []  # while the close runs: where the second line acts
+        self._state = state
         self._task: asyncio.Task[None] | None = None
 
     async def _run(self) -> None:
         while True:
             t0 = time.perf_counter()
+            closing = self._state is not None and self._state() == "close_until_threshold"
             await asyncio.sleep(0.001)
-            self.lags.append(time.perf_counter() - t0 - 0.001)
+            lag = time.perf_counter() - t0 - 0.001
+            self.lags.append(lag)
+            if closing:
+                self.close_lags.append(lag)
 
     def start(self) -> None:
         self._task = asyncio.create_task(self._run())
@@ -60,8 +66,12 @@ class Probe:
         with contextlib.suppress(asyncio.CancelledError):
             await self._task
         lags = sorted(self.lags)
-        return {"p50": lags[len(lags) // 2] * 1e3, "p99": lags[int(len(lags) * 0.99)] * 1e3,
-                "max": lags[-1] * 1e3, "n": len(lags)}
+        out = {"p50": lags[len(lags) // 2] * 1e3, "p99": lags[int(len(lags) * 0.99)] * 1e3,
+               "max": lags[-1] * 1e3, "n": len(lags)}
+        if self.close_lags:
+            out["close_max"] = max(self.close_lags) * 1e3
+            out["close_n"] = len(self.close_lags)
+        return out
 
 
 async def feed_tactile(queue: asyncio.Queue[Any], hz: float) -> None:
@@ -136,7 +146,7 @@ async def run_supervised(cycles: int, latency: float, hz: float, record: bool,
     rec = Recorder(tmp / f"hz{int(hz)}_{int(record)}", RecorderSettings(), cell_id="bench",
                    run_id="b") if record else None
     sup = Supervisor(rig.config, None, rig.policy, recorder=rec, **rig.kwargs())
-    probe = Probe()
+    probe = Probe(lambda: sup.state)
     async with sup:
         rig.presence.all()
         await asyncio.sleep(0.01)
@@ -180,6 +190,10 @@ async def main() -> None:
             ratio = sup["lag"]["p99"] / max(base["lag"]["p99"], 1e-6)
             print(f"  tactile {hz:6.0f} Hz  baseline {fmt_lag(base['lag'])}")
             print(f"  {'':16}supervisor {fmt_lag(sup['lag'])}   p99 ratio {ratio:5.2f}")
+            if "close_max" in sup["lag"]:
+                print(f"  {'':16}during closes: max {sup['lag']['close_max']:6.3f} ms over "
+                      f"{sup['lag']['close_n']} probes (the second line's reaction budget is "
+                      "one 25 ms sample)")
         print("\nper-cycle overhead (cycle wall time - device time), tactile 40 Hz")
         base = await run_bare(args.cycles, args.latency, 40.0)
         b_over = base["cycle_s"] - base["device_s"]

@@ -783,7 +783,9 @@ class Supervisor:
         ceiling = self.settings.supervisor.pressure_ceiling
         # only the pick area counts: a lettuce already placed (or anything else on the table)
         # must not be mistaken for the next one, so pixels outside it read as empty table
-        depth = np.where(self._pick_area_mask(), frame.depth, self._reference.depth)
+        mask = (self._pick_mask if self._pick_mask is not None
+                else await asyncio.to_thread(self._pick_area_mask))  # first time: ~10 ms
+        depth = np.where(mask, frame.depth, self._reference.depth)
         try:
             feats = await asyncio.to_thread(self.features.extract_state, depth,
                                             self._reference.depth, self.camera_model)
