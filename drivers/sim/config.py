@@ -57,7 +57,7 @@ class LettuceRanges:
     root_narrowing: tuple[float, float] = (0.25, 0.45)
     # how much taller the root end is than the leaf end (0 = symmetric profile)
     root_rise: tuple[float, float] = (0.25, 0.5)
-    # bulk density of a head with its air pockets, kg/m³ → mass from the volume (~0.1–1.5 kg)
+    # bulk density of a head with its air pockets, kg/m³ → mass from the volume (~0.1–0.8 kg)
     density: tuple[float, float] = (160.0, 240.0)
     # compliance: raw counts per mm of finger penetration at the root end (stiff core)
     root_stiffness: tuple[float, float] = (2.4, 3.6)

@@ -5,33 +5,44 @@ Units: base frame, mm, rad, s (of the shared clock), kg, N, raw tactile counts. 
 
 Model
 -----
-- **Lettuce** (``lettuce.py``): length 170–320 mm, width 0.45–0.75 of it, height 70–150 mm; a
-  height field over an ellipse-like footprint with elliptic cross-sections, the root end (+u,
-  the direction ``truth.theta`` points) narrower by 25–45 % and taller by 25–50 % than the leaf
-  end, small random lumps. Stiffness in raw counts per mm of penetration rises from the leaf end
-  (0.7–1.2) to the root (2.4–3.6); damage limit 70–95 counts on any one sensor; mass from the
-  integrated volume × bulk density 160–240 kg/m³ (≈0.1–1.5 kg), centre of mass toward the root.
-  A batch of distinct heads per seed (teach: 20, test: 14, separate seeds, as in the paper).
+- **Lettuce** (``lettuce.py``): length 170–320 mm, width 0.45–0.75 of it, height 70–150 mm
+  (half set by the footprint's size: bigger heads are taller); a height field over an
+  ellipse-like footprint with elliptic cross-sections, the root end (+u, the direction
+  ``truth.theta`` points) narrower by 25–45 % and taller by 25–50 % than the spread leaf end,
+  small random lumps. Stiffness in raw counts per mm of penetration rises from the leaf end
+  (0.7–1.2) to the root (2.4–3.6) and doubles at 20 mm of compaction; damage limit 70–95 counts
+  on any one sensor; mass = integrated volume × bulk density 160–240 kg/m³ (≈0.1–0.8 kg),
+  centre of mass toward the denser root. A batch of distinct heads per seed (teach: 20,
+  test: 14, separate seeds, as in the paper).
 - **Camera** (``render.py``): rays of ``policies.camera.CameraModel`` (Kinect v2 depth
   intrinsics, 512×424, mounted 1100 mm above the table) cast onto the table and the height
-  field; the gripper drawn as a disc when over the table; ``DepthNoise`` adds range-dependent
-  noise, dropouts, holes and flying pixels. The reference image is the empty table with its own
-  noise. Colour: 960×540 JPEG from a co-located camera with Kinect v2 colour intrinsics.
-- **Arm** (``arm.py``): straight-line moves at ≤ 1000 mm/s and ≤ 2 rad/s, workspace limits,
-  protective stop on a limit or where the TCP/fingertips would pass below the table.
-- **Hand** (``hand.py``): three rigid fingers (9 sensors each at the ReFlex positions), flex at a
-  commanded velocity or toward a target; each sensor's pressure is stiffness(u) × its
-  penetration into the body; raw counts = offset (σ 1.5) + noise (σ 0.7) + pressure, clipped at
-  127; a finger stops advancing where its contact force (0.08 N per count) reaches a 40 N stall,
-  so pressure keeps rising while a close lasts. One sample per 25 ms tick (ReFlex: 40 Hz).
+  field; the gripper drawn as a 60 mm disc 140 mm above the TCP when it is over the table
+  (home, x = 350, is off the table and out of the picture); ``DepthNoise`` adds
+  range-dependent noise, dropouts, holes and flying pixels. The reference image is the empty
+  table with its own noise. Colour: 960×540 JPEG from a co-located camera with Kinect v2
+  colour intrinsics (fx 1081 px at 1920), a green head (paler at the root) on a grey table.
+- **Arm** (``arm.py``): straight-line moves at ≤ 1000 mm/s and ≤ 2 rad/s, workspace limits
+  (reach 905 mm, radius ≥ 150 mm, z ≤ 1000 mm), a protective stop on a limit at once or where
+  the TCP/fingertips would pass below the table; a stopped arm refuses moves until reset.
+- **Hand** (``hand.py``): three rigid fingers pivoting at knuckles 45 mm either side of the
+  palm (flex 0 = splayed 1.2 rad outward, flex 1.2 = straight down), 9 sensors each at the
+  ReFlex positions; flex at a commanded velocity or toward a target; each sensor's pressure is
+  stiffness(u)·d·(1 + d/20 mm) for its penetration d into the body; raw counts = offset (σ 1.5)
+  + noise (σ 0.7) + pressure, rounded, clipped at 127; a finger stops advancing where its
+  contact force (0.08 N per count) reaches a 40 N stall, so pressure keeps rising while a
+  close lasts. A head on the table slides ≤ 25 mm along the closing axis until the fingers'
+  push balances the thumb's (self-centring). One sample per 25 ms tick (ReFlex: 40 Hz).
 - **Outcome**: when the arm is commanded up while the fingers touch the head, the grip is
-  judged: friction capacity = 2·μ·min(squeeze of thumb, squeeze of fingers 1+2) (squeeze = force
-  along the closing axis; μ from 0.35 at the leaves to 0.9 at the root) against the weight ×
-  1.1 × (1 + lever/(80 mm + 2·contact spread)), lever = distance of the grasp from the
-  centre of mass. Enough → the
-  head moves rigidly with the gripper ("held"); else it slips (stays, nudged). Any sensor above
-  the damage limit bruises it. Opening the hand releases it: "placed" within 150 mm of the
-  place point, else "dropped" where it is; the camera then renders it there.
+  judged by a friction cone per contact: a contact with normal force N whose (effective)
+  outward normal rises α above the horizontal lifts at most N·(μ·cos α − sin α) — fingers
+  pressing on the top only push down; a finger sunk into the leaves sits in a pocket whose
+  wall faces its motion (the normal turns toward it over 6 mm of depth). μ runs from 0.25 at
+  the leaves to 0.9 at the root. Capacity = 2 × the weaker side (thumb vs fingers 1+2),
+  against weight × 1.1 × (1 + lever/(80 mm + 2·contact spread)), lever = distance of the
+  grasp from the centre of mass. Enough → the head moves rigidly with the gripper ("held");
+  else it slips (stays, nudged a few mm). Any sensor above the damage limit bruises it.
+  Opening the hand releases it: "placed" within 150 mm of the place point, else "dropped"
+  where it is; the camera then renders it there.
 
 Realism anchors: Kinect v2 depth error of a few mm near 1 m growing with range, zeros where
 invalid, flying pixels on edges; ReFlex 40 Hz hand_state, 9 TakkTile per finger at 17–49 mm and
