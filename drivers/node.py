@@ -211,12 +211,14 @@ async def run_nodes(nodes: Sequence[Node], stop: asyncio.Event | None = None,
 
 async def serve(bus: BusConfig, make_nodes: Callable[[zenoh.Session], Sequence[Node]],
                 stop: asyncio.Event | None = None,
-                ready: Callable[[Sequence[Node]], None] | None = None) -> None:
-    """Open one session, run the nodes on it until SIGINT/SIGTERM (or ``stop``)."""
+                ready: Callable[[Sequence[Node]], None] | None = None,
+                signals: bool = True) -> None:
+    """Open one session, run the nodes on it until SIGINT/SIGTERM (or ``stop``).
+    ``signals=False`` leaves the process's signals to an embedding host."""
     stop = stop or asyncio.Event()
     loop = asyncio.get_running_loop()
     installed: list[signal.Signals] = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    for sig in (signal.SIGINT, signal.SIGTERM) if signals else ():
         try:
             loop.add_signal_handler(sig, stop.set)
             installed.append(sig)

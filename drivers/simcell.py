@@ -21,7 +21,8 @@ capture is the cycle's verification, which must still see where it went.
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Callable, Sequence
+import contextlib
+from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -29,10 +30,10 @@ import numpy as np
 import zenoh
 from numpy.typing import NDArray
 
-from cellctl.bus import BusConfig
+from cellctl.bus import BusConfig, free_port
 from cellctl.clock import Clock, ScaledClock
 from cellctl.config import Config
-from cellctl.errors import ConfigError, WireError
+from cellctl.errors import ConfigError, DeviceError, WireError
 from cellctl.keys import DEVICES, Keys
 from cellctl.wire import Message
 from drivers.base import REGISTRY, BackendContext, Camera
@@ -241,13 +242,14 @@ async def run_sim(cfg: Config, *, rate: float = 1.0, seed: int | None = None,
                   listen: list[str] | None = None, stop: asyncio.Event | None = None,
                   ready: Callable[[Sequence[Node]], None] | None = None,
                   clock: Clock | None = None, backends: dict[str, Any] | None = None,
-                  auto_scene: bool = True) -> None:
-    """Run the simulated cell until SIGINT/SIGTERM or ``stop``. ``backends`` (with ``clock``)
-    replaces the sim world and backends, for tests (then there is no "sim" node)."""
+                  auto_scene: bool = True, world: Any = None, signals: bool = True) -> None:
+    """Run the simulated cell until SIGINT/SIGTERM or ``stop``. ``world`` (built on ``clock``)
+    is used instead of a new one; ``backends`` (with ``clock``) replaces the sim world and
+    backends, for tests (then there is no "sim" node)."""
     clock = clock or ScaledClock(rate)
-    world = None
     if backends is None:
-        world = build_world(cfg, clock, seed)
+        if world is None:
+            world = build_world(cfg, clock, seed)
         world.new_scene()
         backends = sim_backends(cfg, clock, world)
         if auto_scene:
@@ -261,7 +263,56 @@ async def run_sim(cfg: Config, *, rate: float = 1.0, seed: int | None = None,
             nodes.append(SimNode(session, keys, _WorldHandle(world), clock))
         return nodes
 
-    await serve(sim_bus(cfg, listen), make, stop, ready)
+    await serve(sim_bus(cfg, listen), make, stop, ready, signals)
+
+
+@dataclass
+class SimCell:
+    """A running simulated cell (see :func:`sim_cell`)."""
+
+    world: Any  # drivers.sim.world.World: new_scene(), truth, faults, ...
+    clock: Clock  # the shared sim clock
+    bus: BusConfig  # the cell's listening config; connect with BusConfig(connect=bus.listen)
+    nodes: list[Node]
+
+
+@contextlib.asynccontextmanager
+async def sim_cell(cfg: Config, *, rate: float = 1.0, seed: int | None = None,
+                   listen: list[str] | None = None, clock: Clock | None = None,
+                   auto_scene: bool = True, ready_timeout: float = 30.0
+                   ) -> AsyncIterator[SimCell]:
+    """The simulated cell in the background of the caller's loop (the embedded default of
+    ``cellctl run``, tests): world + nodes up on return, down on exit. Without ``listen`` it
+    listens on a free loopback port; the host keeps its own signal handling."""
+    clock = clock or ScaledClock(rate)
+    world = build_world(cfg, clock, seed)
+    bus = sim_bus(cfg, listen or [f"tcp/127.0.0.1:{free_port()}"])
+    stop = asyncio.Event()
+    up = asyncio.Event()
+    nodes: list[Node] = []
+
+    def ready(ns: Sequence[Node]) -> None:
+        nodes.extend(ns)
+        up.set()
+
+    task = asyncio.create_task(run_sim(cfg, listen=list(bus.listen), stop=stop, ready=ready,
+                                       clock=clock, world=world, auto_scene=auto_scene,
+                                       signals=False))
+    try:
+        waiter = asyncio.ensure_future(up.wait())
+        done, _ = await asyncio.wait({waiter, task}, timeout=ready_timeout,
+                                     return_when=asyncio.FIRST_COMPLETED)
+        waiter.cancel()
+        if task in done:
+            task.result()  # raises why the cell could not start
+        if not up.is_set():
+            raise DeviceError(f"the sim cell did not come up within {ready_timeout:.0f} s",
+                              device="sim")
+        yield SimCell(world, clock, bus, nodes)
+    finally:
+        stop.set()
+        if not task.done():
+            await task
 
 
 class _WorldHandle:

@@ -599,3 +599,31 @@ async def test_shutdown_mid_close_and_mid_move_brings_motion_to_rest() -> None:
     kinds = [e[0] for e in hand.events if e[0] != "read"]
     assert kinds[-1] == "stop"  # the last word to the hand was stop
     assert not arm.moving and arm.position[2] > 150.0 and hand.closed and arm.closed
+
+
+async def test_sim_cell_runs_in_the_background_and_shares_its_world() -> None:
+    pytest.importorskip("drivers.sim.backends")
+    from cellctl.bus import query
+    from drivers.simcell import SimScene, sim_cell
+
+    cfg = from_dict({"cell": {"cell_id": "emb"}, "sim": {"seed": 5}})
+    async with sim_cell(cfg, rate=2.0) as cell:
+        with open_session(BusConfig(connect=list(cell.bus.listen))) as client:
+            watch = Liveliness(client, "cell/emb/*/alive")
+            seen: set[str] = set()
+            while len(seen) < 4:
+                key, _ = await asyncio.wait_for(watch.queue.get(), 10)
+                seen.add(key)
+            await asyncio.sleep(0.1)
+            k = Keys("emb")
+            before = await query(client, k.cmd("sim", "truth"), None, SimScene, timeout=5,
+                                 device="sim")
+            cell.world.new_scene(lettuce_index=4)  # the host drives the same world
+            after = await query(client, k.cmd("sim", "truth"), None, SimScene, timeout=5,
+                                device="sim")
+            state = await ArmClient(client, k).move(move(430.0))
+        nodes = list(cell.nodes)
+    assert (before.scene, after.scene, after.lettuce_index) == (1, 2, 4)
+    assert state.position[2] == pytest.approx(430.0, abs=0.5)
+    assert {n.device for n in nodes} == {"arm", "hand", "camera", "sim"}
+    assert all(n.error is None for n in nodes)
