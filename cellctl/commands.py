@@ -155,8 +155,11 @@ class CommandServer:
 
     async def handle(self, verb: str, payload: bytes | None, *, attachment: Any = None,
                      source_info: Any = None, via: str = "query") -> CommandReply:
-        """Run one command; never raises (a refusal or failure is an ok=false reply)."""
-        async with self._lock:
+        """Run one command; never raises (a refusal or failure is an ok=false reply).
+        start/stop/reset run one at a time; abort and status never wait behind them (an abort
+        must not queue behind a start that is resetting the arm)."""
+        lock = self._lock if verb in ("start", "stop", "reset") else contextlib.nullcontext()
+        async with lock:
             before = self.sup.state
             sender = "unknown"
             try:

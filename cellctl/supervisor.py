@@ -259,6 +259,8 @@ class Supervisor:
         self._flush_task: asyncio.Task[None] | None = None
         self._phase_state = ""
         self._needs_homing = True  # the arm's pose is unknown until it has been sent home
+        self._starting = False  # a start from fault/aborted is resetting the arm
+        self._start_cancelled = False
         self._halting = False  # abort/fault in progress: the runner must not restart a phase
         self.bad_tactile = 0
 
@@ -416,14 +418,23 @@ class Supervisor:
         if missing:
             raise self._refuse("start", f"device(s) not present: {', '.join(missing)}; start "
                                         "their drivers and check the bus")
-        if self.state in ("fault", "aborted"):
+        before = self.state
+        if before in ("fault", "aborted"):
+            self._starting, self._start_cancelled = True, False
             try:
                 await self._call("arm", self.arm.reset(), self.deadlines["arm"])
             except CellError as err:
                 raise self._refuse("start", f"the arm did not reset ({err.message})") from err
+            finally:
+                self._starting = False
+            if self._start_cancelled:
+                raise self._refuse("start", "an abort arrived while the arm was resetting")
+        if self.state != before:  # e.g. an abort arrived while the arm was resetting
+            raise self._refuse("start", f"the cell went from {before} to {self.state} while "
+                                        "starting; send start again")
         self.machine.cycles_left = cycles
         self.machine.consecutive_failures = 0
-        await self._send("start", expect=self.state)
+        await self._send("start", expect=before)
         self._emit("info", "started", cycles=cycles, sender=sender)
         return self.state
 
@@ -439,6 +450,10 @@ class Supervisor:
 
     async def abort(self, sender: str = "unknown") -> str:
         if self.state == "aborted":
+            if self._starting:  # a start is resetting the arm: the abort cancels it
+                self._start_cancelled = True
+                self._emit("warning", "pending_start_cancelled", sender=sender)
+                return self.state
             raise self._refuse("abort", "already aborted; send reset or start")
         self._halting = True
         self._needs_homing = True
@@ -457,13 +472,16 @@ class Supervisor:
         return self.state
 
     async def reset(self, sender: str = "unknown") -> str:
-        if self.state not in ("fault", "aborted"):
+        before = self.state
+        if before not in ("fault", "aborted"):
             raise self._refuse("reset", "only fault or aborted can be reset")
         try:
             await self._call("arm", self.arm.reset(), self.deadlines["arm"])
         except CellError as err:  # reset still clears the cell; start retries the arm reset
             self._emit("warning", "arm_reset_failed", error=err.message)
-        await self._send("reset", expect=self.state)
+        if not await self._send("reset", expect=before):
+            raise self._refuse("reset", f"the cell went from {before} to {self.state} while "
+                                        "resetting; send reset again")
         self._emit("info", "reset", sender=sender)
         return self.state
 

@@ -220,3 +220,24 @@ async def test_serve_runs_until_stopped_and_answers_commands() -> None:
     stop.set()
     final = await asyncio.wait_for(task, 10)
     assert final["state"] == "idle" and final["cycle_count"] == 1
+
+
+async def test_abort_does_not_wait_behind_a_start_resetting_the_arm(bus: tuple[Any, Any]
+                                                                     ) -> None:
+    cell_side, op = bus
+    async with Cell("r1", cell_side) as cell:
+        await asyncio.sleep(0.3)
+        await cell.sup.abort()
+        cell.rig.gate.hang["reset"] = 0  # the arm takes its time to reset
+        starting = asyncio.create_task(ask(op, "r1", "start"))
+        await asyncio.wait_for(cell.rig.gate.entered.wait(), 3)
+        t0 = asyncio.get_running_loop().time()
+        await asyncio.to_thread(put_command, op, "r1", "abort")  # the reset is still pending
+        await asyncio.sleep(0.3)
+        ab = await ask(op, "r1", "status")
+        assert asyncio.get_running_loop().time() - t0 < 2.0 and ab.state == "aborted"
+        cell.rig.gate.release.set()
+        started = await starting
+        # the abort came in between: that start must not set the cell moving
+        assert cell.sup.state == "aborted"
+        assert not started.ok or started.state == "aborted"
