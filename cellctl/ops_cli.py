@@ -21,8 +21,9 @@ CELL_OPT = typer.Option(None, "--cell", help="cell id (default: [cell] cell_id o
                         "else $CELLCTL_CELL, else cell1)")
 CONNECT_OPT = typer.Option(None, "--connect", help="zenoh endpoint of the cell's bus, "
                            f"repeatable (default: the config's bus, else {DEFAULT_ENDPOINT})")
-CONFIG_OPT = typer.Option(None, "--config", help="cell TOML config: cell id and bus "
-                          "settings (user/password) come from it")
+CONFIG_OPT = typer.Option(None, "--config", help="cell TOML config: the cell id and the bus "
+                          "endpoints come from it; the operator's bus identity from "
+                          "$CELLCTL_BUS_USER/$CELLCTL_BUS_PASSWORD (else the config's)")
 TIMEOUT_OPT = typer.Option(5.0, "--timeout", help="seconds to wait for the supervisor")
 SENDER_OPT = typer.Option(None, "--sender", help="who sends this (recorded with the command; "
                           "default $USER@cellctl-cli)")
@@ -38,13 +39,18 @@ def _send(verb: str, cell: str | None, connect: list[str] | None, config: Path |
     cfg = cfgmod.load(config) if config else None
     cell_id = cell or (cfg.cell.cell_id if cfg else None) or os.environ.get("CELLCTL_CELL",
                                                                               "cell1")
-    if cfg is not None:
-        bus = cfg.bus
-        bus = BusConfig(mode="client" if (connect or bus.connect) else bus.mode, listen=[],
-                        connect=list(connect or bus.connect), user=bus.user,
-                        password=bus.password, zenoh_config=bus.zenoh_config)
-    else:
-        bus = BusConfig(mode="client", connect=list(connect or [DEFAULT_ENDPOINT]))
+    endpoints = list(connect or [])
+    if not endpoints and cfg is not None:
+        # on the cell PC: the supervisor's own listening endpoints first, then its router
+        endpoints = [e.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]")
+                     for e in cfg.bus.listen] + list(cfg.bus.connect)
+    # the operator's identity for the bus ACL (not the supervisor's own from the config)
+    user = os.environ.get("CELLCTL_BUS_USER") or None
+    password = os.environ.get("CELLCTL_BUS_PASSWORD") or None
+    if user is None and cfg is not None:
+        user, password = cfg.bus.user, cfg.bus.password
+    bus = BusConfig(mode="client", connect=endpoints or [DEFAULT_ENDPOINT], user=user,
+                    password=password)
     who = sender or f"{os.environ.get('USER', 'unknown')}@cellctl-cli"
     with open_session(bus) as session:
         reply = query_command(session, cell_id, verb, cycles=cycles, sender=who,

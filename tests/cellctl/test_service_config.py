@@ -89,3 +89,31 @@ def test_units_verify() -> None:
                        timeout=60)
     assert p.returncode == 0, p.stderr + p.stdout
     assert "3 units verified" in p.stdout
+
+
+async def test_cli_with_the_cell_config_and_an_operator_identity(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from cellctl.cli import main as cli_main
+
+    port = free_port()
+    conf = tmp_path / "cell.toml"
+    conf.write_text(f'[cell]\ncell_id = "acl2"\n[bus]\nlisten = ["tcp/0.0.0.0:{port}"]\n'
+                    'user = "supervisor"\npassword = "change-me"\n')
+    sup_bus = BusConfig(listen=[f"tcp/127.0.0.1:{port}"], user="supervisor",
+                        password="change-me", zenoh_config=str(acl_files(tmp_path)))
+    rig = Rig("acl2")
+    with open_session(sup_bus) as s:
+        async with Supervisor(rig.config, s, rig.policy, clock=FakeClock(),
+                              **rig.kwargs()) as sup:
+            rig.presence.all()
+            server = CommandServer(s, sup)
+            monkeypatch.setenv("CELLCTL_BUS_PASSWORD", "change-me")
+            monkeypatch.setenv("CELLCTL_BUS_USER", "cellctl-cli")
+            args = ["status", "--config", str(conf), "--timeout", "1.5"]
+            assert await asyncio.to_thread(cli_main, args) == 0
+            assert "cell acl2: idle" in capsys.readouterr().out
+            monkeypatch.setenv("CELLCTL_BUS_USER", "dashboard")  # a viewer: no commands
+            assert await asyncio.to_thread(cli_main, args) == 2
+            assert "no supervisor of cell 'acl2'" in capsys.readouterr().err
+            server.close()
