@@ -168,26 +168,45 @@ def error_from_reply(reply_payload: bytes, device: str) -> CellError:
 
 async def query(session: zenoh.Session, key: str, request: Message | None, reply_type: type[M],
                 *, timeout: float, device: str,
-                priority: zenoh.Priority = PRIO_CONTROL) -> M:
-    """One request → one typed reply, with a deadline. Runs zenoh's blocking get in a thread.
+                priority: zenoh.Priority = PRIO_CONTROL,
+                attachment: bytes | None = None) -> M:
+    """One request → one typed reply, with a deadline.
 
+    Non-blocking: the reply callback (a zenoh thread) only hands the first reply to a future on
+    the loop, so any number of queries can be in flight without tying up threads.
     Raises DeviceTimeout when nobody answers in time, the translated CellError when the device
     replies with an ErrorReply, WireError when the reply is malformed.
     """
     payload = request.encode() if request is not None else None
+    loop = asyncio.get_running_loop()
+    fut: asyncio.Future[tuple[str, bytes] | None] = loop.create_future()
 
-    def _get() -> tuple[str, bytes] | None:
-        replies = session.get(key, payload=payload, timeout=timeout, priority=priority,
-                              congestion_control=zenoh.CongestionControl.BLOCK)
-        for reply in replies:
-            if reply.ok is not None:
-                return "ok", reply.ok.payload.to_bytes()
-            if reply.err is not None:
-                return "err", reply.err.payload.to_bytes()
-        return None
+    def _settle(value: tuple[str, bytes] | None) -> None:
+        if not fut.done():
+            fut.set_result(value)
 
+    def _on_reply(reply: zenoh.Reply) -> None:  # zenoh thread: hand off only
+        if reply.ok is not None:
+            got = ("ok", reply.ok.payload.to_bytes())
+        elif reply.err is not None:
+            got = ("err", reply.err.payload.to_bytes())
+        else:
+            return
+        with contextlib.suppress(RuntimeError):
+            loop.call_soon_threadsafe(_settle, got)
+
+    def _on_done() -> None:  # zenoh thread: all replies in (or timed out)
+        with contextlib.suppress(RuntimeError):
+            loop.call_soon_threadsafe(_settle, None)
+
+    kwargs: dict[str, Any] = {}
+    if attachment is not None:
+        kwargs["attachment"] = attachment
+    session.get(key, zenoh.handlers.Callback(_on_reply, _on_done), payload=payload,
+                timeout=timeout, priority=priority,
+                congestion_control=zenoh.CongestionControl.BLOCK, **kwargs)
     try:
-        got = await asyncio.wait_for(asyncio.to_thread(_get), timeout + 1.0)
+        got = await asyncio.wait_for(fut, timeout + 1.0)
     except TimeoutError:
         got = None
     if got is None:
@@ -247,7 +266,7 @@ class Service:
         except Exception as err:  # a bug must still answer, not leave the caller hanging
             out = ErrorReply("DeviceError", f"{self.device} failed handling {self.key}: "
                              f"{type(err).__name__}: {err}", {}).encode()
-        await asyncio.to_thread(self._reply, q, out)
+        self._reply(q, out)  # non-blocking send; no thread needed
 
     def _reply(self, q: zenoh.Query, out: bytes) -> None:
         try:

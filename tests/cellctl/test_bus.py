@@ -82,3 +82,20 @@ async def test_liveliness_sees_token_come_and_go() -> None:
         assert await asyncio.wait_for(watch.queue.get(), 3) == ("cell/t/arm/alive", True)
         token.undeclare()
         assert await asyncio.wait_for(watch.queue.get(), 3) == ("cell/t/arm/alive", False)
+
+
+async def test_many_queries_in_flight_do_not_starve_each_other() -> None:
+    """Queries hold no threads while they wait: 40 slow ones at once all get their answer."""
+    a, b = loopback_pair()
+    with open_session(a) as sa, open_session(b) as sb:
+        async def slow(payload: bytes | None) -> Ack:
+            await asyncio.sleep(0.5)
+            return Ack(Ack.decode(payload or b"").what)
+
+        svc = Service(sa, "cell/t/arm/cmd/slow", slow, device="arm")
+        await _settle()
+        replies = await asyncio.gather(*(
+            query(sb, "cell/t/arm/cmd/slow", Ack(str(i)), Ack, timeout=3.0, device="arm")
+            for i in range(40)))
+        assert sorted(int(r.what) for r in replies) == list(range(40))
+        svc.undeclare()
