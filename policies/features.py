@@ -35,7 +35,8 @@ the fraction does not matter. Bodies that bulge out over their own base (widest 
 table) are pushed slightly away from the nadir by this rule (see tests/policies/test_features.py).
 
 Failures are typed (``FeatureError.reason``): ``invalid_image``, ``no_object``, ``cut_by_edge``,
-``multiple_objects``. A state is never returned silently wrong.
+``multiple_objects`` (also when two objects touch and form one blob: its outline then has a deep
+notch). A state is never returned silently wrong.
 """
 
 from __future__ import annotations
@@ -98,6 +99,10 @@ class FeatureConfig:
     # |median height| of the valid frame beyond this means the reference does not belong to
     # this view (other camera pose, swapped arguments, wrong units), mm.
     max_reference_offset_mm: float = 25.0
+    # Deepest notch (convexity defect) the outline of ONE object may have, px. A head's outline
+    # is convex up to lumps and noise (≤ 4.5 px measured on synthetic and sim heads); two
+    # touching heads leave a notch of ≥ 9 px where they meet, and are refused.
+    max_notch_px: float = 7.0
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> ConfigError:
@@ -126,6 +131,8 @@ class FeatureConfig:
             raise bad("min_valid_fraction", "must be in (0, 1]")
         if not self.max_reference_offset_mm > 0:
             raise bad("max_reference_offset_mm", "must be > 0 mm")
+        if not self.max_notch_px > 0:
+            raise bad("max_notch_px", "must be > 0 px")
 
     @classmethod
     def from_dict(cls, d: dict) -> FeatureConfig:
@@ -272,6 +279,9 @@ def _height(depth: NDArray, reference: NDArray, cam: CameraModel
 # --------------------------------------------------------------------------- blobs
 
 _OPEN3 = np.ones((3, 3), np.uint8)
+# Closes channels a few px wide (holes next to the rim, pixels lost to the opening) but not the
+# wide V between two touching heads.
+_NOTCH_CLOSE = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7))
 
 
 def _segment(height: NDArray[np.float32], cfg: FeatureConfig
@@ -324,14 +334,19 @@ def _window(img: NDArray, u: float, v: float, half: int) -> NDArray:
     return img[max(iv - half, 0):min(iv + half + 1, hh), max(iu - half, 0):min(iu + half + 1, ww)]
 
 
+def _median(x: NDArray) -> float:
+    """Median of the non-NaN values (NaN if none); np.nanmedian costs 10x more on small sets."""
+    w = np.sort(x[x == x], axis=None)
+    n = w.size
+    return 0.5 * float(w[(n - 1) // 2] + w[n // 2]) if n else math.nan
+
+
 def _robust(img: NDArray, u: float, v: float, half: int) -> float:
     """Median ignoring NaN over a window, widened up to 3x when it is all invalid."""
     for grow in (1, 2, 3):
-        w = _window(img, u, v, half * grow)
-        w = np.sort(w[w == w], axis=None)  # w == w drops NaN; np.median costs 10x more here
-        n = w.size
-        if n:
-            return 0.5 * float(w[(n - 1) // 2] + w[n // 2])
+        m = _median(_window(img, u, v, half * grow))
+        if m == m:
+            return m
     return math.nan
 
 
@@ -378,6 +393,18 @@ def _chord(poly: NDArray, a: NDArray, ax: NDArray, s0: NDArray) -> NDArray:
     out = np.full(s0.shape, np.nan)
     out[has] = np.nanmax(tc[has], axis=1) - np.nanmin(tc[has], axis=1)
     return out
+
+
+def _deepest_notch(contour: NDArray) -> float:
+    """Depth of the deepest convexity defect of an image contour, px."""
+    try:
+        hull = cv2.convexHull(contour, returnPoints=False)
+        defects = cv2.convexityDefects(contour, hull)
+    except cv2.error:  # a self-touching outline; no defect measurable
+        return 0.0
+    if defects is None or len(defects) == 0:
+        return 0.0
+    return float(defects.reshape(-1, 4)[:, 3].max()) / 256.0  # fixed point, 8 fraction bits
 
 
 def _rim_heights(x: NDArray, k: int) -> NDArray:
@@ -443,8 +470,7 @@ def extract_state(depth: NDArray, reference: NDArray, camera: CameraModel | None
                            "the depth and the reference image; check the camera (covered, "
                            "out of range) and the reference image", reason="invalid_image")
     # The table dominates any frame; its median height must be near 0 if the reference fits.
-    sample = height[::8, ::8]
-    med = float(np.nanmedian(sample))
+    med = _median(height[::8, ::8])
     if abs(med) > c.max_reference_offset_mm:
         raise FeatureError(f"the table lies {med:.0f} mm above the reference; the reference "
                            "image does not match this view — re-take the reference of the "
@@ -504,16 +530,32 @@ def extract_state(depth: NDArray, reference: NDArray, camera: CameraModel | None
     filled = (sub.astype(bool) | (closed.astype(bool) & ~froi)).astype(
         np.uint8)
     contours, _ = cv2.findContours(filled, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    cont = max(contours, key=len)[:, 0, :].astype(np.float64)
-    if len(cont) < 8:
+    cont_i = max(contours, key=len)
+    if len(cont_i) < 8:
         raise FeatureError("object outline too small to measure", reason="no_object")
+    # Notch test on the mask closed over channels a few px wide (holes next to the rim,
+    # pixels lost to the opening); the V where two heads touch is far wider.
+    # Invalid pixels inside the outline's convex hull count as object here: a hole in the rim
+    # is no gap between two objects.
+    hull_mask = np.zeros_like(filled)
+    cv2.fillConvexPoly(hull_mask, cv2.convexHull(cont_i), 1)
+    cand = (filled.astype(bool) | (hull_mask.astype(bool) & ~froi)).view(np.uint8)
+    shut = cv2.morphologyEx(cand, cv2.MORPH_CLOSE, _NOTCH_CLOSE)
+    cs, _ = cv2.findContours(shut, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    notch = _deepest_notch(max(cs, key=len))
+    if notch > c.max_notch_px:
+        # Refused whatever ``multiple`` says: a merged blob is no object's state.
+        raise FeatureError(f"the object's outline has a {notch:.0f} px notch: two objects "
+                           "touch (or overlap); separate them so each lies on its own",
+                           reason="multiple_objects", notch_px=notch)
+    cont = cont_i[:, 0, :].astype(np.float64)
 
     # ---- outline on the table plane
     cu, cv_ = cont[:, 0] + ru0, cont[:, 1] + rv0
     rim = _rim_heights(height[cv_.astype(int), cu.astype(int)].astype(np.float64),
                             c.window_px // 2)
     if not np.all(np.isfinite(rim)):
-        fill = np.nanmedian(rim) if np.any(np.isfinite(rim)) else c.min_height_mm
+        fill = _median(rim) if np.any(np.isfinite(rim)) else c.min_height_mm
         rim = np.where(np.isfinite(rim), rim, fill)
     # Outward normal from the outline's tangent; the outline then runs along pixel edges.
     k = 2
@@ -537,10 +579,10 @@ def extract_state(depth: NDArray, reference: NDArray, camera: CameraModel | None
 
     # ---- direction: toward the taller half (the root end)
     mean_pos, mean_neg = _half_heights(cam, height, a_xy, ax, length, width,
-                                       float(np.median(rim)))
+                                       _median(rim))
     # Typical top height: where the look-ups of a, b, c start (fewer re-projections).
-    h_guess = float(np.nanmean([mean_pos, mean_neg])) if np.isfinite(
-        [mean_pos, mean_neg]).any() else 0.0
+    known = [m for m in (mean_pos, mean_neg) if math.isfinite(m)]
+    h_guess = sum(known) / len(known) if known else 0.0
     if mean_neg > mean_pos:
         ax = -ax
     if not abs(mean_pos - mean_neg) >= c.direction_margin_mm:  # also when NaN
@@ -585,16 +627,15 @@ def extract_state(depth: NDArray, reference: NDArray, camera: CameraModel | None
                            "a, b, c; check the camera image (holes, reflections)",
                            reason="invalid_image")
     dwin = _window(np.asarray(depth), ua, va, half).astype(np.float64)
-    dwin = dwin[np.isfinite(dwin) & (dwin > 0)]
-    d_a = float(np.median(dwin)) if dwin.size else math.nan
+    dwin = dwin[dwin > 0]  # 0 and NaN are invalid depth
+    d_a = _median(dwin)
     z_a = float(cam.pixel_to_base(ua, va, d_a)[2]) if math.isfinite(d_a) else math.nan
     if not math.isfinite(z_a):
         raise FeatureError("no valid depth at the object's centroid", reason="invalid_image")
     band = 0.5 * c.window_px * geo.mm_per_px * np.linspace(-1.0, 1.0, 5)
     chords = _chord(outline, a_xy, ax, np.concatenate([0.25 * length + band,
                                                        -0.25 * length + band]))
-    w_b = float(np.nanmedian(chords[:5])) if np.any(np.isfinite(chords[:5])) else math.nan
-    w_c = float(np.nanmedian(chords[5:])) if np.any(np.isfinite(chords[5:])) else math.nan
+    w_b, w_c = _median(chords[:5]), _median(chords[5:])
     if not (math.isfinite(w_b) and math.isfinite(w_c)):
         raise FeatureError("object outline does not cross its own axis at b or c",
                            reason="no_object")

@@ -268,6 +268,22 @@ def test_two_lettuces_with_largest_rule_take_the_largest_and_flag() -> None:
     assert math.hypot(f.state[0] - 450, f.state[1] + 150) < 15  # the larger body (a = 110)
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_touching_lettuces_are_refused_even_with_the_largest_rule(seed: int) -> None:
+    rng = np.random.default_rng(40 + seed)
+    a = random_body(rng, x=520.0, y=-60.0)
+    ang = rng.uniform(0, 2 * math.pi)
+    # Centre distance a bit less than the sum of the half-widths: the footprints overlap.
+    dist = 0.9 * (a.b + 55.0)
+    b = Body(x=520.0 + dist * math.cos(ang), y=-60.0 + dist * math.sin(ang),
+             theta=ang + math.pi / 2, a=110.0, b=55.0, c=80.0)
+    sc = make_scene([a, b], rng)
+    for rule in ("refuse", "largest"):
+        with pytest.raises(FeatureError) as ei:
+            extract_state(sc.depth, sc.reference, cfg=FeatureConfig(multiple=rule))
+        assert ei.value.reason == "multiple_objects"
+
+
 def test_small_debris_is_ignored_and_flagged() -> None:
     rng = np.random.default_rng(2)
     lettuce = Body(x=560, y=-50, theta=0.7, a=120, b=65, c=85)
@@ -331,7 +347,7 @@ def test_heavy_noise_and_holes_still_within_tolerance() -> None:
     ("min_blob_area_px", 2.5), ("window_px", 4), ("window_px", 0), ("edge_margin_px", -1),
     ("multiple", "first"), ("comparable_ratio", 0.0), ("comparable_ratio", 1.5),
     ("direction_margin_mm", -1.0), ("rim_height_fraction", 1.2), ("hole_fill_px", 0),
-    ("min_valid_fraction", 0.0), ("max_reference_offset_mm", 0.0),
+    ("min_valid_fraction", 0.0), ("max_reference_offset_mm", 0.0), ("max_notch_px", 0.0),
 ])
 def test_feature_config_validates_each_field(field: str, value: object) -> None:
     with pytest.raises(ConfigError) as ei:

@@ -1,0 +1,164 @@
+"""Feature extraction speed per 512×424 frame, against a baseline measured in the same run.
+
+Run: ``.venv/bin/python bench/bench_features.py [--scenes 30 --rounds 15]``.
+
+- ``extract_state``: policies.features (cv2 threshold/open/label on the bounding box of what
+  stands out, outline on the table plane, window medians at a, b, c).
+- baseline: the straightforward version written here — scipy.ndimage opening + label, the
+  largest label by bincount, every mask pixel back-projected with numpy, pixel moments for the
+  centroid and axes, nanmedian windows for heights and mask pixels in a band for widths.
+
+Also printed: where extract_state's time goes (height image, segmentation, the rest) and the
+accuracy of both against the scenes' ground truth (the baseline measures the visible surface,
+so it is biased toward the camera where perspective is strong).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from policies.camera import CameraModel
+from policies.features import (
+    FeatureConfig,
+    _default_camera,
+    _height,
+    _segment,
+    extract_state,
+)
+from tests.policies.scenes import Scene, make_scene, random_body
+
+
+def baseline_state(depth: np.ndarray, reference: np.ndarray, cam: CameraModel,
+                   cfg: FeatureConfig) -> np.ndarray:
+    """Straightforward numpy/scipy state: the same 12 numbers, no attention to speed."""
+    d = depth.astype(np.float64)
+    r = reference.astype(np.float64)
+    d[d <= 0] = np.nan
+    r[r <= 0] = np.nan
+    h = r - d
+    mask = np.nan_to_num(h, nan=0.0) > cfg.min_height_mm
+    mask = ndimage.binary_opening(mask, structure=np.ones((3, 3)))
+    lab, n = ndimage.label(mask, structure=np.ones((3, 3)))
+    if n == 0:
+        raise RuntimeError("no object")
+    sizes = np.bincount(lab.ravel())
+    sizes[0] = 0
+    obj = lab == int(np.argmax(sizes))
+    v, u = np.nonzero(obj & np.isfinite(h))
+    pts = cam.pixel_to_base(u.astype(float), v.astype(float), d[v, u])
+    xy = pts[:, :2]
+    a = xy.mean(axis=0)
+    cov = np.cov((xy - a).T, bias=True)
+    ev, evec = np.linalg.eigh(cov)
+    length, width = 4 * math.sqrt(ev[1]), 4 * math.sqrt(ev[0])
+    ax = evec[:, 1]
+    s = (xy - a) @ ax
+    hv = h[v, u]
+    if hv[s < 0].mean() > hv[s > 0].mean():
+        ax, s = -ax, -s
+    tcoord = (xy - a) @ np.array([-ax[1], ax[0]])
+
+    def height_at(p: np.ndarray) -> float:
+        k = int(np.argmin(np.sum((xy - p) ** 2, axis=1)))
+        uu, vv = u[k], v[k]
+        half = cfg.window_px // 2
+        return float(np.nanmedian(h[vv - half:vv + half + 1, uu - half:uu + half + 1]))
+
+    def width_at(s0: float) -> float:
+        band = np.abs(s - s0) < 5.0
+        return float(tcoord[band].max() - tcoord[band].min()) if np.any(band) else math.nan
+
+    b, c = a + 0.25 * length * ax, a - 0.25 * length * ax
+    h_a = height_at(a)
+    return np.array([a[0], a[1], h_a, h_a, length, width, ax[0], ax[1], height_at(b),
+                     width_at(0.25 * length), height_at(c), width_at(-0.25 * length)])
+
+
+def timed(fn: Callable[[Scene], object], scenes: list[Scene], rounds: int) -> list[float]:
+    for sc in scenes[:3]:
+        fn(sc)
+    out = []
+    for _ in range(rounds):
+        for sc in scenes:
+            t0 = time.perf_counter()
+            fn(sc)
+            out.append(time.perf_counter() - t0)
+    return out
+
+
+def pct(xs: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(xs) * 1e3, q))
+
+
+def accuracy(states: list[np.ndarray], scenes: list[Scene]) -> tuple[float, float, float]:
+    cen, ang, rel = [], [], []
+    for s, sc in zip(states, scenes, strict=True):
+        t = sc.truths[0]
+        cen.append(math.hypot(s[0] - t.x, s[1] - t.y))
+        th = math.atan2(s[7], s[6])
+        ang.append(abs(math.degrees((th - t.theta + math.pi) % (2 * math.pi) - math.pi)))
+        rel.append(max(abs(s[4] / t.length - 1), abs(s[5] / t.width - 1)))
+    return max(cen), max(ang), 100 * max(rel)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenes", type=int, default=30)
+    ap.add_argument("--rounds", type=int, default=15)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+
+    rng = np.random.default_rng(args.seed)
+    t0 = time.perf_counter()
+    scenes = [make_scene([random_body(rng)], rng) for _ in range(args.scenes)]
+    print(f"{len(scenes)} scenes rendered in {time.perf_counter() - t0:.1f} s "
+          f"(lettuce-like bodies anywhere in the pick area, Kinect noise and holes)")
+    cam, cfg = _default_camera(), FeatureConfig()
+
+    ours = timed(lambda sc: extract_state(sc.depth, sc.reference), scenes, args.rounds)
+    base_rounds = max(2, args.rounds // 5)
+    base = timed(lambda sc: baseline_state(sc.depth, sc.reference, cam, cfg), scenes,
+                 base_rounds)
+    t_h = timed(lambda sc: _height(sc.depth, sc.reference, cam), scenes, args.rounds)
+    hs = [_height(sc.depth, sc.reference, cam)[0] for sc in scenes]
+    t_s = []
+    for _ in range(args.rounds):
+        for h in hs:
+            t1 = time.perf_counter()
+            _segment(h, cfg)
+            t_s.append(time.perf_counter() - t1)
+
+    acc_ours = accuracy([extract_state(sc.depth, sc.reference).state for sc in scenes], scenes)
+    acc_base = accuracy([baseline_state(sc.depth, sc.reference, cam, cfg) for sc in scenes],
+                        scenes)
+    p50_o, p50_b = pct(ours, 50), pct(base, 50)
+    print()
+    print(f"{'per frame':<26} {'p50 ms':>8} {'p95 ms':>8} {'ratio':>7}   "
+          f"{'max |Δa| mm':>11} {'max Δθ °':>9} {'max l,w %':>9}")
+    print(f"{'baseline (scipy + numpy)':<26} {p50_b:8.2f} {pct(base, 95):8.2f} {1.0:7.2f}   "
+          f"{acc_base[0]:11.2f} {acc_base[1]:9.2f} {acc_base[2]:9.2f}")
+    print(f"{'extract_state':<26} {p50_o:8.2f} {pct(ours, 95):8.2f} {p50_b / p50_o:7.2f}x  "
+          f"{acc_ours[0]:11.2f} {acc_ours[1]:9.2f} {acc_ours[2]:9.2f}")
+    print()
+    rest = p50_o - pct(t_h, 50) - pct(t_s, 50)
+    print("where extract_state's p50 goes:")
+    print(f"  height image (subtract, invalid → NaN)  {pct(t_h, 50):6.2f} ms")
+    print(f"  threshold + open + label                {pct(t_s, 50):6.2f} ms")
+    print(f"  outline, moments, a/b/c look-ups, rest  {rest:6.2f} ms")
+    print(f"target ≤ 3 ms p50: {'met' if p50_o <= 3.0 else 'NOT met'} "
+          f"(samples: ours {len(ours)}, baseline {len(base)}; "
+          f"machine load {Path('/proc/loadavg').read_text().split()[0]})")
+
+
+if __name__ == "__main__":
+    main()
