@@ -68,9 +68,14 @@ async def test_production_acl_only_operators_command_the_cell(tmp_path: Path) ->
 
             reply = await asyncio.to_thread(as_user, "hmi", "status")
             assert reply.ok  # type: ignore[attr-defined]
-            for user in ("foxglove-bridge", "arm-node"):
+            # a viewer may read the status but not command; a device node may do neither
+            viewer = await asyncio.to_thread(as_user, "foxglove-bridge", "status")
+            assert viewer.ok  # type: ignore[attr-defined]
+            for user, verb in (("foxglove-bridge", "start"), ("arm-node", "status"),
+                               ("arm-node", "start")):
                 with pytest.raises(DeviceTimeout):
-                    await asyncio.to_thread(as_user, user, "status")
+                    await asyncio.to_thread(as_user, user, verb)
+            assert sup.state == "idle"
             with pytest.raises(DeviceTimeout):  # wrong password: no link at all
                 await asyncio.to_thread(as_user, "hmi", "status", "wrong")
             rig.gate.hang["move"] = 1  # pre-grasp (move 0 is homing)
@@ -113,7 +118,11 @@ async def test_cli_with_the_cell_config_and_an_operator_identity(
             args = ["status", "--config", str(conf), "--timeout", "1.5"]
             assert await asyncio.to_thread(cli_main, args) == 0
             assert "cell acl2: idle" in capsys.readouterr().out
-            monkeypatch.setenv("CELLCTL_BUS_USER", "dashboard")  # a viewer: no commands
-            assert await asyncio.to_thread(cli_main, args) == 2
+            monkeypatch.setenv("CELLCTL_BUS_USER", "dashboard")  # a viewer: status only
+            assert await asyncio.to_thread(cli_main, args) == 0
+            capsys.readouterr()
+            start = ["start", "--config", str(conf), "--timeout", "1.5"]
+            assert await asyncio.to_thread(cli_main, start) == 2
             assert "no supervisor of cell 'acl2'" in capsys.readouterr().err
+            assert sup.state == "idle"
             server.close()
