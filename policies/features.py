@@ -18,7 +18,10 @@ State (``policies.columns.STATE_COLUMNS`` order)::
   over a small band along the axis), mm.
 
 **Direction rule.** (cosθ, sinθ) points toward the end whose half of the footprint is taller on
-average — the root end of a lettuce is taller and narrower — so b = a + l/4·(cosθ, sinθ) is
+average — the root end of a lettuce is taller and narrower. "Taller on average" is the mean
+surface height over a band along the major axis (0.05–0.45 of the length from a on each side,
+±0.1 of the width across), each point read at the pixel that sees it through the camera model,
+so perspective does not favour the half facing the camera. So b = a + l/4·(cosθ, sinθ) is
 always the root-side point and c the leaf-side one. If the two halves' mean heights differ by
 less than ``FeatureConfig.direction_margin_mm`` the direction is resolved deterministically
 (the one with cosθ > 0, or sinθ > 0 when cosθ = 0) and the result is flagged
@@ -32,7 +35,14 @@ rim height measured there. For a body standing on the table with near-vertical s
 lettuce heads lie like this) the true edge lies halfway between the grazing point's vertical
 projection and its shadow on the table, hence 0.5; on the near side the rim is at the table and
 the fraction does not matter. Bodies that bulge out over their own base (widest well above the
-table) are pushed slightly away from the nadir by this rule (see tests/policies/test_features.py).
+table) are pushed slightly away from the nadir by this rule: measured at the pick area's corners,
+≤ 3 mm with the widest section at 0.3 of the semi-height, ≤ 5 mm at 0.5
+(``test_bodies_bulging_over_their_base_stay_bounded``).
+
+Flags (``Features.flags``): ``ambiguous_direction``; ``multiple_objects`` (rule "largest" took
+the largest of several comparable blobs); ``small_extra_blobs`` (debris ignored);
+``occluded_a``/``_b``/``_c`` (the surface above that point is hidden behind a taller part, so
+its height is that of the occluder).
 
 Failures are typed (``FeatureError.reason``): ``invalid_image``, ``no_object``, ``cut_by_edge``,
 ``multiple_objects`` (also when two objects touch and form one blob: its outline then has a deep
