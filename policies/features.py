@@ -528,7 +528,6 @@ def extract_state(depth: NDArray, reference: NDArray, camera: CameraModel | None
     sub = (labels[rv0:rv1, ru0:ru1] == blob.label).view(np.uint8)
     ker = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (c.hole_fill_px, c.hole_fill_px))
     closed = cv2.morphologyEx(sub, cv2.MORPH_CLOSE, ker)
-    # Only invalid pixels may be filled: a valid table pixel between two objects stays table.
     # Grow the mask down to half the threshold where its rim is low (the near side of a body
     # standing on the table ends at the table): the threshold alone would shorten the
     # footprint there. Not where the rim is high — those neighbours are flying pixels.
@@ -537,8 +536,9 @@ def extract_state(depth: NDArray, reference: NDArray, camera: CameraModel | None
         low_rim = (sub.astype(bool) & ~np.greater(hroi, 3.0 * c.min_height_mm)).view(np.uint8)
         sub = (sub.astype(bool) | (cv2.dilate(low_rim, _OPEN3).astype(bool) & low)).view(
             np.uint8)
-    filled = (sub.astype(bool) | (closed.astype(bool) & ~froi)).astype(
-        np.uint8)
+    # The closing may fill only invalid pixels: a valid table pixel between two objects stays
+    # table.
+    filled = (sub.astype(bool) | (closed.astype(bool) & ~froi)).astype(np.uint8)
     contours, _ = cv2.findContours(filled, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     cont_i = max(contours, key=len)
     if len(cont_i) < 8:
