@@ -26,7 +26,7 @@ from policies.features import (
     find_blobs,
     height_image,
 )
-from tests.policies.scenes import PICK_X, PICK_Y, Body, make_scene, random_body
+from tests.policies.scenes import PICK_X, PICK_Y, Body, make_scene, random_body, render
 
 IDX = {name: i for i, name in enumerate(STATE_COLUMNS)}
 
@@ -34,6 +34,27 @@ IDX = {name: i for i, name in enumerate(STATE_COLUMNS)}
 def _angle_err_deg(theta: float, truth: float) -> float:
     """Directed angle difference: a flipped axis (wrong root end) counts as 180°."""
     return abs(math.degrees((theta - truth + math.pi) % (2 * math.pi) - math.pi))
+
+
+# ----------------------------------------------------------------------------- renderer
+
+def test_renderer_matches_closed_form_geometry() -> None:
+    """The ground truth is only as good as the renderer: a sphere resting on the table right
+    below the camera has a closed-form top depth and a circular silhouette of angular radius
+    asin(R / D), D the distance from the camera to its centre."""
+    r = 100.0
+    cam = CameraModel()
+    sphere = Body(x=550.0, y=100.0, theta=0.0, a=r, b=r, c=r, z0=r, taper_h=0.0, taper_w=0.0)
+    ideal, table = render([sphere], cam, step=1.0)
+    u, v = round(cam.cx), round(cam.cy)
+    p = cam.pixel_to_base(float(u), float(v), ideal[v, u])
+    assert p[2] == pytest.approx(math.sqrt(r * r - sum((p[:2] - [550, 100]) ** 2)) + r,
+                                 abs=0.01)
+    n_obj = int(np.count_nonzero(ideal < table - 1e-6))
+    d = 1100.0 - r
+    rad_px = cam.fx * math.tan(math.asin(r / d))
+    assert n_obj == pytest.approx(math.pi * rad_px**2, rel=0.01)
+    assert np.all(table == pytest.approx(1100.0))
 
 
 # ----------------------------------------------------------------------------- accuracy
