@@ -61,10 +61,13 @@ def driver_bus(cfg: config_mod.Config, device: str, listen: list[str] | None = N
                               "'tcp/127.0.0.1:7447'", field=f"{device}.node.{name}")
     listen_eps = list(n_listen) if n_listen is not None else list(bus.listen)
     connect_eps = list(n_connect) if n_connect is not None else list(bus.connect)
+    # a device node authenticates as itself (the ACL gives devices no ctl/** rights), not
+    # with the supervisor's identity from [bus]
+    user, password = node.get("user", bus.user), node.get("password", bus.password)
     return BusConfig(mode=bus.mode, listen=list(listen) if listen else listen_eps,
                      connect=list(connect) if connect else connect_eps,
-                     multicast_scouting=bus.multicast_scouting, user=bus.user,
-                     password=bus.password, zenoh_config=bus.zenoh_config)
+                     multicast_scouting=bus.multicast_scouting, user=user,
+                     password=password, zenoh_config=bus.zenoh_config)
 
 
 async def run_driver(cfg: config_mod.Config, device: str, backend: str | None = None,

@@ -36,7 +36,7 @@ S = TypeVar("S")  # what a watched stream yields once decoded
 NODE_OPTIONS = "node"  # [<device>.node] sub-table: the node's own settings, not the backend's
 # keys of [<device>.node] that replace [bus] listen/connect for a driver run on its own
 # (`cellctl driver`): a driver on the cell PC must not listen on the supervisor's endpoint
-NODE_BUS_KEYS = ("listen", "connect")
+NODE_BUS_KEYS = ("listen", "connect", "user", "password")
 
 
 def split_options(options: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
