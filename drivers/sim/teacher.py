@@ -5,8 +5,9 @@ position, bad grip). The teleop teaching command turns a :class:`TeacherPlan` in
 input; :func:`execute_plan` runs one directly on a :class:`World` for tests and benchmarks.
 
 The intended policy (all from ground truth the teacher sees):
-- position: on the major axis, 12 % of the length from the centre toward the root end (stiffer,
-  nearer the centre of mass), palm high enough that the open fingertips clear the table;
+- position: on the major axis, 14–24 % of the length from the centre toward the root end
+  (stiffer, nearer the centre of mass; the wider the head the nearer the narrower root), palm
+  just over the top and high enough that the open fingertips clear the table;
 - orientation: top-down, closing axis d2 across the body (θ + 90°, so d2 is a continuous
   function of the state's cos θ, sin θ);
 - finger configuration f: pre-curled so the open fingertips land just outside the flanks;
@@ -35,6 +36,7 @@ INCONSISTENT = LABELS[1:]
 PALM_OVER_TOP = -5.0  # mm: the palm settles this far over the head's top (−: into the leaves)
 SPT_BASE = 16.0  # raw counts: the lightest squeeze the teacher uses
 SPT_PER_KG = 95.0  # raw counts per kg at root-side stiffness 3 counts/mm
+SPT_MAX_SHARE = 0.7  # never squeeze past this share of the head's bruise limit
 
 
 @dataclass
@@ -106,12 +108,15 @@ class SimTeacher:
 
     # ------------------------------------------------------------------ the intended policy
 
-    def intended(self, truth: Truth, u_share: float = 0.12, yaw_offset: float = 0.0
+    def intended(self, truth: Truth, u_share: float | None = None, yaw_offset: float = 0.0
                  ) -> TeacherPlan:
-        """The noise-free intended grasp (``u_share`` of the length toward the root)."""
+        """The noise-free intended grasp at ``u_share`` of the length toward the root (default:
+        the teacher's choice, further toward the narrower root for wide heads)."""
         lt = truth.lettuce
         if lt is None:
             raise ValueError("truth has no lettuce model")
+        if u_share is None:
+            u_share = 0.14 + 0.10 * float(np.clip((lt.width - 140.0) / 70.0, 0.0, 1.0))
         pose = LettucePose(float(truth.centre[0]), float(truth.centre[1]), truth.theta,
                            float(truth.centre[2]))
         ug = u_share * lt.length
@@ -129,7 +134,7 @@ class SimTeacher:
         pre = float(np.clip(0.1 + 0.5 * (lt.length - 170.0) / 150.0, 0.0, 0.7))
         k = float(lt.stiffness_at(np.array([ug]))[0])
         spt = SPT_BASE + SPT_PER_KG * lt.mass * (k / 3.0) ** 0.3
-        spt = float(np.clip(spt, 12.0, 0.6 * lt.damage_limit))
+        spt = float(np.clip(spt, 12.0, SPT_MAX_SHARE * lt.damage_limit))
         rot = top_grasp_rotation(truth.theta + np.pi / 2 + yaw_offset)
         return TeacherPlan(np.array([gp[0], gp[1], pz]), rot, f, pre, np.full(3, spt))
 
@@ -147,7 +152,8 @@ class SimTeacher:
             raise ValueError(f"label must be one of {LABELS}, got {label!r}")
         j = self.jitter
         detail = ""
-        u_share, yaw_off = 0.12, 0.0
+        u_share: float | None = None
+        yaw_off = 0.0
         if label == "wrong_end":
             u_share = -float(rng.uniform(0.28, 0.38))  # over the spread leaves
             detail = f"grasp at {u_share:+.2f}·length (leaf end)"
