@@ -23,13 +23,14 @@ def _root() -> None:
 
 
 def _register() -> None:
-    from cellctl import ops_cli
+    from cellctl import ops_cli, teach_cli
     from drivers import cli as drivers_cli
     from policies import cli as policies_cli
 
     policies_cli.register(app)
     drivers_cli.register(app)
     ops_cli.register(app)
+    teach_cli.register(app)
 
 
 def main(argv: list[str] | None = None) -> int:
