@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from cellctl.clock import FakeClock
+from drivers.reflex.tactile import significant_pressure
 from drivers.sim.config import WorldConfig
 from drivers.sim.teacher import INCONSISTENT, SimTeacher, execute_plan
 from drivers.sim.world import World
@@ -34,6 +35,7 @@ def test_consistent_plans_mostly_succeed() -> None:
     ("wrong_orientation", 0.25, "slipped"),
     ("missed_position", 0.25, None),
     ("wrong_end", 0.45, "slipped"),
+    ("bad_grip", 0.1, None),
 ])
 def test_inconsistent_plans_mostly_fail(label: str, max_success: float,
                                         expected: str | None) -> None:
@@ -96,3 +98,39 @@ def test_bad_teacher_settings_are_refused() -> None:
     w = World(WorldConfig(seed=2), FakeClock())
     with pytest.raises(ValueError, match="label"):
         SimTeacher().plan(w.new_scene(t=0.0), label="oops")
+
+
+def test_too_light_a_squeeze_slips_and_an_early_release_drops() -> None:
+    w = World(WorldConfig(seed=6), FakeClock())
+    teacher = SimTeacher(seed=4)
+    tr = w.new_scene(t=0.0)
+    light = teacher.plan(tr, label="consistent")
+    light.spt = np.full(3, 8.0)  # just past first touch
+    ex = execute_plan(w, light, t0=0.0)
+    assert ex.truth.outcome == "slipped" and ex.truth.state == "on_table", ex.truth.events
+    assert any(e[1] == "slipped" for e in ex.truth.events)
+    # a good grasp released on the way, far from the place point: dropped where it was
+    for _ in range(5):
+        tr = w.new_scene(t=0.0)
+        plan = teacher.plan(tr, label="consistent")
+        w.hand_position(np.full(3, plan.f), plan.pre, 0.0)
+        t = w.move(plan.position, plan.rotation, 600.0, 1.0).arrival
+        w.hand_velocity(np.full(3, 0.3), t)
+        k = int(np.ceil(t / 0.025))
+        while True:
+            s = w.hand_sample(k * 0.025, k)
+            if significant_pressure(s.pressure).max() >= plan.spt[0] or k * 0.025 > t + 5:
+                break
+            k += 1
+        w.hand_stop(k * 0.025)
+        up = plan.position + np.array([0.0, 0.0, 200.0])
+        t = w.move(up, plan.rotation, 300.0, k * 0.025 + 0.03).arrival
+        if w.truth_at(t).state == "held":
+            break
+    else:
+        pytest.fail("no grasp held in 5 tries")
+    w.hand_position(np.zeros(3), plan.pre, t)
+    after = w.truth_at(t + 1.0)
+    assert after.state == "dropped" and not after.success
+    assert np.hypot(*(after.centre[:2] - up[:2])) < 60  # fell under the gripper
+    assert after.centre[2] == 0.0
