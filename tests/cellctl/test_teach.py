@@ -119,8 +119,8 @@ def test_torn_last_row_is_cut_on_open(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(("header", "why"), [
     (list(DEMO_COLUMNS[:-1]), "a column missing"),
-    (list(DEMO_COLUMNS[1:]) + [DEMO_COLUMNS[0]], "columns reordered"),
-    (list(DEMO_COLUMNS) + ["note"], "an extra column"),
+    ([*list(DEMO_COLUMNS[1:]), DEMO_COLUMNS[0]], "columns reordered"),
+    ([*list(DEMO_COLUMNS), "note"], "an extra column"),
     (["a", "b"], "another file"),
 ])
 def test_existing_csv_with_another_header_is_refused(tmp_path: Path, header: list[str],
@@ -332,7 +332,7 @@ async def _demonstrate(ts: TeachSession, arm: FakeArm, hand: FakeHand, cam: Fake
     follow = asyncio.create_task(ts._follow())
     await ts.prepare()
     ts.phase = "idle"
-    above = grasp_pos + [0, 0, 120]
+    above = grasp_pos + np.array([0.0, 0.0, 120.0])
     await ts.handle(_inp(1, above, rotation=rot, preshape=pre, flex=flex))
     await asyncio.sleep(0.01)
     await ts.handle(_inp(2, grasp_pos, rotation=rot, preshape=pre, flex=flex))
@@ -401,7 +401,7 @@ async def test_recorded_action_is_the_pose_hand_and_tactile_at_the_grasp(tmp_pat
 ])
 async def test_outcome_and_failed_features(tmp_path: Path, fail: str, scene: str, outcome: str,
                                            written: bool) -> None:
-    ts, arm, hand, cam, writer = _session(tmp_path, FakeFeatures(fail))
+    ts, _arm, _hand, cam, writer = _session(tmp_path, FakeFeatures(fail))
     rot = top_grasp_rotation(np.pi / 2)
     pos = np.array([560.0, -30.0, 80.0])
     follow = asyncio.create_task(ts._follow())
@@ -430,7 +430,7 @@ async def test_outcome_and_failed_features(tmp_path: Path, fail: str, scene: str
 
 
 async def test_lift_without_grasp_and_release_withdraws(tmp_path: Path) -> None:
-    ts, arm, hand, cam, writer = _session(tmp_path)
+    ts, _arm, hand, _cam, _writer = _session(tmp_path)
     pos = np.array([560.0, -30.0, 80.0])
     await ts.prepare()
     ts.phase = "idle"
@@ -446,9 +446,9 @@ async def test_lift_without_grasp_and_release_withdraws(tmp_path: Path) -> None:
 
 async def test_no_devices_on_the_bus_names_them() -> None:
     a, _ = loopback_pair()
-    with open_session(a) as s:
-        with pytest.raises(DeviceError, match=r"arm, hand, camera.*cellctl sim"):
-            await wait_for_devices(s, Keys("nobody"), 0.3)
+    with open_session(a) as s, pytest.raises(DeviceError,
+                                             match=r"arm, hand, camera.*cellctl sim"):
+        await wait_for_devices(s, Keys("nobody"), 0.3)
 
 
 # ---------------------------------------------------------------------- end to end
