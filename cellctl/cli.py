@@ -24,6 +24,7 @@ def _root() -> None:
 
 def _register() -> None:
     from cellctl import ops_cli, teach_cli
+    from cellctl import run as run_cli
     from drivers import cli as drivers_cli
     from policies import cli as policies_cli
 
@@ -31,6 +32,7 @@ def _register() -> None:
     drivers_cli.register(app)
     ops_cli.register(app)
     teach_cli.register(app)
+    run_cli.register(app)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,264 @@
+"""``cellctl run``: the cell's main job.
+
+With no config it is the **embedded default** a new user meets first: the shared sim world and
+the three driver nodes (``drivers.simcell``) plus the supervisor, on loopback zenoh, a policy
+taught by the simulated teacher and trained at first use (cached under the data directory, so
+later runs start at once), N cycles at accelerated sim time on the unseen test batch, one MCAP
+recording, and a printed summary.
+
+With ``--config`` it runs against whatever drivers are on the bus (the systemd service): the
+supervisor serves the ``ctl`` verbs and idles until told to start (or runs ``--cycles`` at once
+and exits when they are done).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from cellctl import config as cfgmod
+from cellctl import log as cell_log
+from cellctl.bus import BusConfig, open_session
+from cellctl.errors import CellError, PolicyError
+
+DEFAULT_MODEL_NAME = "sim-default"
+
+
+@dataclass
+class EmbeddedOptions:
+    # grasp cycles to run on the unseen test batch
+    cycles: int = 10
+    # sim time runs this many times faster than wall time
+    rate: float = 10.0
+    # seed of the world (lettuce batch, poses) and of the teacher
+    seed: int = 0
+    # trained model to use; None = the cached default, taught and trained at first use
+    model: Path | None = None
+    # where recordings and the cached default model go (per cell, per run)
+    data_dir: Path = Path("runs")
+    # demonstrations the simulated teacher gives when the default model is trained
+    demos: int = 120
+    # share of the teacher's demonstrations that go wrong (paper: 28 of 525 ≈ 5 %)
+    inconsistent: float = 0.06
+    # extra TOML sections (e.g. [supervisor], [sim]) layered over the embedded defaults
+    overrides: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.cycles < 1:
+            raise cfgmod.ConfigError("--cycles must be >= 1", field="cycles")
+        if not self.rate > 0:
+            raise cfgmod.ConfigError("--rate must be > 0", field="rate")
+        if self.demos < 20:
+            raise cfgmod.ConfigError("--demos must be >= 20 (the folds need them)",
+                                     field="demos")
+        if not 0.0 <= self.inconsistent < 0.5:
+            raise cfgmod.ConfigError("--inconsistent must be in [0, 0.5)", field="inconsistent")
+
+
+def embedded_config(opts: EmbeddedOptions) -> cfgmod.Config:
+    data: dict[str, Any] = {"cell": {"cell_id": "sim1", "data_dir": str(opts.data_dir)}}
+    for k, v in opts.overrides.items():
+        data[k] = v
+    return cfgmod.from_dict(data, source="<embedded default>")
+
+
+def default_model_dir(opts: EmbeddedOptions, cell_id: str) -> Path:
+    return (opts.data_dir / cell_id / "models" /
+            f"{DEFAULT_MODEL_NAME}-seed{opts.seed}-n{opts.demos}-i{opts.inconsistent:g}")
+
+
+async def ensure_policy(opts: EmbeddedOptions, cfg: cfgmod.Config, session: Any, cell: Any,
+                        echo: Any) -> Any:
+    """The policy for the embedded run: ``--model``, else the cached default, else teach the
+    simulated teacher's demonstrations on the teaching batch and train (Algorithm 1)."""
+    from policies.policy import Policy
+
+    if opts.model is not None:
+        return Policy.load(opts.model)
+    target = default_model_dir(opts, cfg.cell.cell_id)
+    if target.exists():
+        try:
+            return Policy.load(target)
+        except PolicyError as err:
+            echo(f"cached default model unusable ({err.message}); teaching and training anew")
+    from cellctl.keys import Keys
+    from cellctl.sim_teacher import teach_sim
+    from policies.dataset import load_demos
+    from policies.train import TrainOptions, train
+
+    demo_dir = opts.data_dir / cfg.cell.cell_id / "demos"
+    demo_dir.mkdir(parents=True, exist_ok=True)
+    csv = demo_dir / f"{target.name}.csv"
+    if csv.exists():
+        csv.unlink()  # a half set from an interrupted first run: teach it again whole
+    cell.world.use_batch("teach")
+    echo(f"first run: the simulated teacher gives {opts.demos} demonstrations "
+         f"({opts.inconsistent:.0%} inconsistent) on the teaching batch …")
+    t0 = time.monotonic()
+    rep = await teach_sim(session, Keys(cfg.cell.cell_id), csv, n=opts.demos,
+                          inconsistent=opts.inconsistent, seed=opts.seed)
+    echo(f"  {getattr(rep, 'n_written', opts.demos)} demonstrations in "
+         f"{time.monotonic() - t0:.0f} s → {csv}")
+    echo("training the policy (consistency filter, eq. 3; ε-SVR, eq. 4–5) …")
+    t0 = time.monotonic()
+    demos = load_demos(csv)
+    report = await asyncio.to_thread(train, demos, target, TrainOptions(seed=opts.seed))
+    echo(f"  kept {report.get('n_kept')} of {report.get('n_demos')} demonstrations, trained in "
+         f"{time.monotonic() - t0:.0f} s → {target}")
+    return Policy.load(target)
+
+
+async def run_embedded(opts: EmbeddedOptions, echo: Any = print) -> dict[str, Any]:
+    from cellctl.commands import CommandServer
+    from cellctl.mcap_io import summarize
+    from cellctl.supervisor import build
+    from drivers.simcell import sim_cell
+
+    cfg = embedded_config(opts)
+    async with sim_cell(cfg, rate=opts.rate, seed=opts.seed) as cell:
+        with open_session(BusConfig(connect=list(cell.bus.listen))) as session:
+            policy = await ensure_policy(opts, cfg, session, cell, echo)
+            cell.world.use_batch("test")
+            cell.world.new_scene()
+            sup = build(cfg, session, policy, clock=cell.clock)
+            async with sup:
+                server = CommandServer(session, sup)
+                echo(f"cell {cfg.cell.cell_id} on {cell.bus.listen[0]} (try: cellctl status "
+                     f"--cell {cfg.cell.cell_id} --connect {cell.bus.listen[0]}); running "
+                     f"{opts.cycles} cycles at {opts.rate:g}× sim time …")
+                await wait_devices(sup, timeout=15.0)
+                t0 = time.monotonic()
+                try:
+                    status = await sup.run_cycles(opts.cycles)
+                finally:
+                    server.close()
+                wall = time.monotonic() - t0
+            files = list(sup.recorder.files) if sup.recorder is not None else []
+    summaries = [summarize(f) for f in files if Path(f).exists()]
+    return {"status": status, "wall_s": wall, "recordings": [str(f) for f in files],
+            "summaries": summaries, "model_checksum": str(getattr(policy, "checksum", ""))}
+
+
+async def wait_devices(sup: Any, timeout: float) -> None:
+    """Until every device's liveliness token has been seen (wall time)."""
+    from cellctl.errors import DeviceTimeout
+
+    deadline = time.monotonic() + timeout
+    while not all(sup.alive.values()):
+        if time.monotonic() > deadline:
+            missing = [d for d, up in sup.alive.items() if not up]
+            raise DeviceTimeout(f"device(s) {', '.join(missing)} did not appear on the bus "
+                                f"within {timeout:.0f} s", device=",".join(missing))
+        await asyncio.sleep(0.05)
+
+
+def summary_lines(result: dict[str, Any]) -> list[str]:
+    s = result["status"]
+    n = s.get("cycle_count", 0)
+    ok = s.get("successes", 0)
+    lines = [f"cycles {n}, successes {ok} ({ok / n:.0%})" if n else "no cycle completed",
+             f"state {s.get('state')}, wall time {result['wall_s']:.1f} s, model "
+             f"{result['model_checksum'][:12]}"]
+    outcomes: dict[str, int] = {}
+    phases: dict[str, list[float]] = {}
+    for summ in result["summaries"]:
+        for k, v in summ.get("outcomes", {}).items():
+            outcomes[k] = outcomes.get(k, 0) + v
+        for k, v in summ.get("phases", {}).items():
+            phases.setdefault(k, []).extend([v["mean_s"]] * v["n"])
+    if outcomes:
+        lines.append("outcomes: " + ", ".join(f"{k} {v}" for k, v in sorted(outcomes.items())))
+    if phases:
+        lines.append("mean phase durations (sim s): " + ", ".join(
+            f"{k} {sum(v) / len(v):.2f}" for k, v in phases.items()))
+    if s.get("last_fault"):
+        lf = s["last_fault"]
+        lines.append(f"last fault: {lf.get('error')} in {lf.get('state')}: {lf.get('message')}")
+    for r in result["recordings"]:
+        lines.append(f"recording: {r}  (open in Foxglove with docs/foxglove-layout.json)")
+    return lines
+
+
+async def run_configured(config_path: Path, cycles: int | None) -> dict[str, Any]:
+    """Against the drivers on the bus: serve ctl verbs; with ``cycles``, start at once and
+    return once they are done."""
+    from cellctl.settings import load_settings
+    from cellctl.supervisor import load_policy, serve
+
+    cfg = cfgmod.load(config_path)
+    policy = load_policy(load_settings(cfg))
+    stop = asyncio.Event()
+    if cycles is None:
+        return await serve(cfg, policy, stop=stop)
+
+    from cellctl.commands import CommandServer
+    from cellctl.supervisor import build
+
+    with open_session(cfg.bus) as session:
+        sup = build(cfg, session, policy)
+        async with sup:
+            server = CommandServer(session, sup)
+            try:
+                await wait_devices(sup, timeout=sup.settings.supervisor.ready_timeout)
+                status = await sup.run_cycles(cycles)
+            finally:
+                server.close()
+    return {"status": status}
+
+
+def main(config: Path | None, cycles: int | None, rate: float, seed: int, model: Path | None,
+         data_dir: Path, demos: int, inconsistent: float, as_json: bool) -> None:
+    import typer
+
+    cell_log.configure(level="warning" if config is None else "info")
+    if config is not None:
+        result = asyncio.run(run_configured(config, cycles))
+        typer.echo(json.dumps(result.get("status", result), indent=2, default=str))
+        return
+    opts = EmbeddedOptions(cycles=cycles or 10, rate=rate, seed=seed, model=model,
+                           data_dir=data_dir, demos=demos, inconsistent=inconsistent)
+
+    def echo(msg: str) -> None:
+        if not as_json:
+            typer.echo(msg, err=True)
+
+    with contextlib.suppress(KeyboardInterrupt):
+        result = asyncio.run(run_embedded(opts, echo))
+        if as_json:
+            typer.echo(json.dumps(result, indent=2, default=str))
+        else:
+            for line in summary_lines(result):
+                typer.echo(line)
+        return
+    raise CellError("interrupted: motion was aborted and the recording closed")
+
+
+def register(app: Any) -> None:
+    import typer
+
+    @app.command("run")
+    def run(
+        config: Path | None = typer.Option(None, "--config", help="cell TOML config: run "
+                                           "against the drivers on the bus (the service); "
+                                           "without it, the embedded simulated cell"),
+        cycles: int | None = typer.Option(None, "--cycles", min=1, help="cycles to run (embedded "
+                                          "default 10; with --config: start at once, exit after)"),
+        rate: float = typer.Option(10.0, "--rate", help="embedded: sim time / wall time"),
+        seed: int = typer.Option(0, "--seed", help="embedded: world and teacher seed"),
+        model: Path | None = typer.Option(None, "--model", help="embedded: a trained model "
+                                          "directory instead of the cached default"),
+        data_dir: Path = typer.Option(Path("runs"), "--data-dir", help="embedded: recordings, "
+                                      "demonstrations and the cached default model"),
+        demos: int = typer.Option(120, "--demos", help="embedded: demonstrations the sim "
+                                  "teacher gives when the default model is trained"),
+        inconsistent: float = typer.Option(0.06, "--inconsistent", help="embedded: share of "
+                                           "inconsistent demonstrations"),
+        as_json: bool = typer.Option(False, "--json", help="print the result as JSON"),
+    ) -> None:
+        """Run the cell: the embedded simulated cell by default, or --config for a real one."""
+        main(config, cycles, rate, seed, model, data_dir, demos, inconsistent, as_json)
