@@ -24,9 +24,11 @@ four buttons as *levels* (held = True; the session acts on their edges):
   verifies the outcome (the lettuce gone from the pick area and present at the place point).
 - ``release`` pressed: open the hand; a recorded grasp without a lift is withdrawn (retry).
 
-A demonstration starts at the first input after the previous one ended (with ``lift``
-released): the initial image and the state are captured then, before the arm moves — place the
-next head before touching the controller. The session publishes :class:`TeachStatus` on
+A demonstration starts at the first input after the previous one ended with ``lift`` released
+and the commanded pose moved away (``[teach] start_motion_mm``) from where the last one left it,
+so a device that streams while it lies still does not start one: the initial image and the
+state are captured then, before the arm moves — place the next head before moving the
+controller. The session publishes :class:`TeachStatus` on
 ``cell/<id>/teleop/status`` (phase, demonstration number, outcome) for the teacher's display
 and for the simulated teacher (``cellctl.sim_teacher``).
 
@@ -111,6 +113,10 @@ class TeachSettings:
     # the fingers wrapped further under the head than a model's threshold stop (seen on the
     # sim: p_z + 30 mm put the fingertips on the table), and a few cm more drop do no harm
     place_clearance: float = 50.0
+    # a new demonstration starts once the commanded pose has moved this far from where the
+    # previous demonstration's last input left it (mm): a streaming device lying still, or the
+    # hand resting on it, must not start one before the next head is on the table
+    start_motion_mm: float = 10.0
     # how often the status is repeated while waiting (s, wall): late subscribers catch up
     status_period: float = 0.5
     # wait this long for the arm, hand and camera to be on the bus at start (s, wall)
@@ -123,6 +129,7 @@ class TeachSettings:
         _num("deadband_mm", self.deadband_mm, 0.0)
         _num("deadband_rad", self.deadband_rad, 0.0)
         _num("place_clearance", self.place_clearance, 0.0, 500.0)
+        _num("start_motion_mm", self.start_motion_mm, 0.0)
         _num("status_period", self.status_period, 0.01, 60.0)
         _num("presence_timeout", self.presence_timeout, 0.1, 600.0)
 
@@ -483,6 +490,7 @@ class TeachSession:
         self._reference: DepthFrame | None = None
         self._geometry: _Geometry | None = None
         self._after_lift_seq = -1
+        self._rest_pose: Array | None = None  # the pose the last demonstration's inputs left
         self._done = asyncio.Event()
         self._finished = asyncio.Event()  # wakes run() when a demonstration ends
         self._status_pub: Any = None
@@ -590,13 +598,16 @@ class TeachSession:
 
     # ------------------------------------------------------------ inputs
     def _is_new_demo_input(self, inp: TeleopInput) -> bool:
-        return self.phase == "idle" and inp.seq > self._after_lift_seq and not inp.lift
+        if self.phase != "idle" or inp.seq <= self._after_lift_seq or inp.lift:
+            return False
+        rest = self._rest_pose
+        return rest is None or float(np.linalg.norm(inp.position - rest)) \
+            > self.teach.start_motion_mm
 
     async def handle(self, inp: TeleopInput) -> None:
         """Act on one teleop input (edges of the buttons against the previous input)."""
         if self.phase in ("placing", "done"):
-            if self.phase == "placing":
-                self._prev = inp
+            self._rest_pose = np.asarray(inp.position, float).copy()
             return
         if self.phase == "idle":
             if not self._is_new_demo_input(inp):
@@ -757,6 +768,8 @@ class TeachSession:
             self.log.warning("lift_without_grasp", demo=None if d is None else d.index)
             return
         self._after_lift_seq = seq
+        if self._prev is not None:
+            self._rest_pose = np.asarray(self._prev.position, float).copy()
         self._set_phase("placing")
         self._place_task = asyncio.create_task(self._place_and_verify(d))
 
@@ -805,6 +818,9 @@ class TeachSession:
             return
         self.log.warning("demo_aborted", demo=d.index, reason=reason)
         self.phase = "placing"  # nothing follows the teacher while the cell recovers
+        self._after_lift_seq = self.last_seq
+        if self._prev is not None:
+            self._rest_pose = np.asarray(self._prev.position, float).copy()
         with contextlib.suppress(CellError):
             await self.hand.open()
         with contextlib.suppress(CellError):

@@ -393,6 +393,25 @@ async def test_recorded_action_is_the_pose_hand_and_tactile_at_the_grasp(tmp_pat
     assert lab["row"] == "0" and lab["outcome"] == "success"
 
 
+async def test_next_demonstration_starts_only_when_the_controller_moves(tmp_path: Path
+                                                                       ) -> None:
+    ts, arm, hand, cam, _writer = _session(tmp_path)
+    rot = top_grasp_rotation(np.pi / 2)
+    pos = np.array([560.0, -30.0, 80.0])
+    await _demonstrate(ts, arm, hand, cam, pos, rot, flex=0.3, pre=0.2,
+                       tactile=_tactile(0.2, 4))
+    assert ts.phase == "idle" and len(ts.demos) == 1
+    captures = cam.seq
+    # the device keeps streaming where the teacher left it, lift released: no new demonstration
+    for k in range(8, 12):
+        await ts.handle(_inp(k, pos + np.array([3.0, -2.0, 1.0]), rotation=rot))
+    assert ts.phase == "idle" and cam.seq == captures
+    await ts.handle(_inp(12, pos + np.array([0.0, 0.0, 60.0]), rotation=rot))
+    assert ts.phase == "following"
+    assert cam.seq == captures + 1  # the initial image of demonstration 2
+    assert ts._demo is not None and ts._demo.index == 1
+
+
 @pytest.mark.parametrize(("fail", "scene", "outcome", "written"), [
     ("", "place", "success", True),
     ("", "pick", "failed", True),  # verified a failure: still a demonstration (the filter's job)
@@ -519,10 +538,15 @@ def test_two_processes_teach_a_set_that_train_accepts(tmp_path: Path) -> None:
     hit = len(rejected & planted)
     ok = {k: [lab["outcome"] == "success" for lab in labels
               if (lab["teacher_label"] == "consistent") == k] for k in (True, False)}
+    sim_ok = {k: [lab["sim_outcome"] == "success" for lab in labels
+                  if (lab["teacher_label"] == "consistent") == k] for k in (True, False)}
+    assert all(lab["sim_outcome"] for lab in labels)
     print(f"\nteach e2e: {n} demos in {wall:.1f} s wall at rate 10 "
           f"({wall / n:.2f} s/demo incl. start-up); written {len(demos)}; "
-          f"success consistent {sum(ok[True])}/{len(ok[True])}, "
-          f"inconsistent {sum(ok[False])}/{len(ok[False])}; filter rejected {sorted(rejected)} "
+          f"verified success consistent {sum(ok[True])}/{len(ok[True])}, "
+          f"inconsistent {sum(ok[False])}/{len(ok[False])} (sim truth, bruises count: "
+          f"{sum(sim_ok[True])}/{len(ok[True])}, {sum(sim_ok[False])}/{len(ok[False])}); "
+          f"filter rejected {sorted(rejected)} "
           f"planted {sorted(planted)}: precision {hit}/{len(rejected)}, "
           f"recall {hit}/{len(planted)}")
 
@@ -539,3 +563,26 @@ def _check_log(path: Path, n_written: int, n: int) -> None:
     assert topics.get("/cell/state", 0) >= n_written
     assert topics.get("/hand/tactile", 0) > 0
     assert topics.get("/camera/depth", 0) >= 4 * n_written  # the four moments
+
+
+# ---------------------------------------------------------------------- command line
+
+@pytest.mark.parametrize(("args", "match"), [
+    (["--teacher", "robot"], "--teacher must be sim or teleop"),
+    (["--inconsistent", "1.5"], "--inconsistent"),
+    (["--n", "0"], "--n must be >= 1"),
+    ([], "no bus endpoint"),
+    (["--connect", "tcp/127.0.0.1:1", "--out-bad-header"], "different header"),
+])
+def test_teach_command_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                              args: list[str], match: str) -> None:
+    from cellctl.cli import main
+
+    out = tmp_path / "demos.csv"
+    if "--out-bad-header" in args:
+        args = [a for a in args if a != "--out-bad-header"]
+        out.write_text("x_a,y_a\n1,2\n")
+    code = main(["teach", "--out", str(out), *args])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and match in err, err
