@@ -185,13 +185,26 @@ class _AppendCsv:
         self.truncated = 0
         self._fh: io.TextIOWrapper | None = None
 
-    def open(self) -> None:
+    def check(self) -> None:
+        """Refuse a path this cannot write (or an existing file with another header) without
+        creating or changing anything."""
         p = self.path
         if p.is_dir():
             raise DataError(f"{self.what} {p} is a directory; give a file name", path=str(p))
-        if not p.parent.exists():
+        if not p.parent.is_dir():
             raise DataError(f"cannot write {self.what} {p}: the directory {p.parent} does not "
                             "exist", path=str(p))
+        if p.exists() and p.stat().st_size > 0:
+            self._read_checked()
+            if not os.access(p, os.W_OK):
+                raise DataError(f"{self.what} {p} is not writable", path=str(p))
+        elif not os.access(p.parent, os.W_OK):
+            raise DataError(f"cannot write {self.what} {p}: the directory {p.parent} is not "
+                            "writable; choose another --out", path=str(p))
+
+    def open(self) -> None:
+        p = self.path
+        self.check()
         if not p.exists() or p.stat().st_size == 0:
             self._create()
         else:
@@ -218,7 +231,7 @@ class _AppendCsv:
                             "--out", path=str(p)) from err
         _fsync_dir(p.parent)
 
-    def _check_existing(self) -> None:
+    def _read_checked(self) -> bytes:
         p = self.path
         try:
             data = p.read_bytes()
@@ -232,6 +245,11 @@ class _AppendCsv:
                 f"{', first ' + repr(header[0]) if header else ''}); expected exactly "
                 f"{','.join(self.header[:3])},… ({len(self.header)} columns). Write to a new "
                 "file or fix that one", path=str(p))
+        return data
+
+    def _check_existing(self) -> None:
+        p = self.path
+        data = self._read_checked()
         if not data.endswith(b"\n"):  # a crash tore the last row: it never completed
             keep = data.rfind(b"\n") + 1
             self.truncated = len(data) - keep
@@ -285,6 +303,11 @@ class DemoWriter:
         self.labels_path = labels_path(self.path)
         self.csv = _AppendCsv(self.path, DEMO_COLUMNS, "demonstration CSV")
         self.labels = _AppendCsv(self.labels_path, LABEL_COLUMNS, "labels file")
+
+    def check(self) -> None:
+        """What ``open`` would refuse, without creating anything."""
+        self.csv.check()
+        self.labels.check()
 
     def open(self) -> DemoWriter:
         self.csv.open()
@@ -491,7 +514,6 @@ class TeachSession:
         self._geometry: _Geometry | None = None
         self._after_lift_seq = -1
         self._rest_pose: Array | None = None  # the pose the last demonstration's inputs left
-        self._done = asyncio.Event()
         self._finished = asyncio.Event()  # wakes run() when a demonstration ends
         self._status_pub: Any = None
         self._tasks: list[asyncio.Task[Any]] = []
@@ -870,7 +892,6 @@ class TeachSession:
 
     def _phase_idle(self) -> None:
         self._set_phase("idle")
-        self._done.set()
         self._finished.set()
 
     # ------------------------------------------------------------ run
@@ -939,6 +960,9 @@ class TeachSession:
                     await t
             if own_inbox:
                 inputs.undeclare()
+                with contextlib.suppress(Exception):
+                    self._status_pub.undeclare()
+                self._status_pub = None
         return self.demos[start:]
 
     async def _status_repeat(self) -> None:
@@ -947,7 +971,3 @@ class TeachSession:
             if self.phase == "idle":
                 self._status()
 
-    async def wait_demo(self) -> None:
-        """Until the next demonstration finishes (for in-process drivers)."""
-        self._done.clear()
-        await self._done.wait()

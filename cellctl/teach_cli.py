@@ -89,7 +89,7 @@ async def _teach(cfg: object, bus: object, out: Path, teacher: str, inconsistent
     keys = Keys(cfg.cell.cell_id)
     log_dir = log_dir or Path(recording_dir(cfg, settings))
     # refuse a bad --out before touching the bus (checks the header of an existing file)
-    DemoWriter(out).open().close()
+    DemoWriter(out).check()
     with open_session(bus) as session:  # type: ignore[arg-type]
         if teacher == "sim":
             report = await teach_sim(session, keys, out, n or 20, inconsistent, seed,

@@ -582,7 +582,10 @@ def test_teach_command_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     if "--out-bad-header" in args:
         args = [a for a in args if a != "--out-bad-header"]
         out.write_text("x_a,y_a\n1,2\n")
+    before = out.read_bytes() if out.exists() else None
     code = main(["teach", "--out", str(out), *args])
     assert code == 2
+    assert (out.read_bytes() if out.exists() else None) == before  # nothing written
+    assert not labels_path(out).exists()
     err = capsys.readouterr().err
     assert err.startswith("error: ") and match in err, err
