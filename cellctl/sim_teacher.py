@@ -299,10 +299,12 @@ async def teach_sim(session: zenoh.Session, keys: Keys, out_csv: str | Path, n: 
                     log_dir: str | Path | None = None, settings: Settings | None = None,
                     teach: TeachSettings | None = None, run_id: str | None = None,
                     progress: Callable[[Demonstration], None] | None = None,
-                    presence_timeout: float | None = None) -> TeachReport:
+                    presence_timeout: float | None = None, world: Any = None) -> TeachReport:
     """Teach ``n`` demonstrations with the simulated teacher on a running sim cell reached by
     ``session`` (in-process; no subprocess). Appends to ``out_csv`` and its labels file; with
-    ``log_dir`` also writes an MCAP teaching log there."""
+    ``log_dir`` also writes an MCAP teaching log there. The teacher needs the heads' shape
+    models: from ``world`` (the sim cell's World, when it runs in this process) or else built
+    from ``config``'s ``[sim]`` section, which must then be the sim cell's."""
     from drivers.sim.teacher import SimTeacher
 
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
@@ -317,7 +319,7 @@ async def teach_sim(session: zenoh.Session, keys: Keys, out_csv: str | Path, n: 
                            devices=(*DEVICES, "sim"),
                            hint=" (the simulated teacher also needs the sim node of "
                                 "`cellctl sim`)")
-    batches = _Batches(cfg.extra.get("sim", {}))
+    batches = world if world is not None else _Batches(cfg.extra.get("sim", {}))
     teacher = SimTeacher(seed=seed, inconsistent_share=inconsistent)
     recorder = _recorder(cfg, log_dir, run_id)
     t0 = time.monotonic()

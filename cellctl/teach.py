@@ -183,6 +183,7 @@ class _AppendCsv:
         self.what = what
         self.rows = 0
         self.truncated = 0
+        self.created = False  # open() made the file (it did not exist or was empty)
         self._fh: io.TextIOWrapper | None = None
 
     def check(self) -> None:
@@ -207,6 +208,7 @@ class _AppendCsv:
         self.check()
         if not p.exists() or p.stat().st_size == 0:
             self._create()
+            self.created = True
         else:
             self._check_existing()
         try:
@@ -303,6 +305,7 @@ class DemoWriter:
         self.labels_path = labels_path(self.path)
         self.csv = _AppendCsv(self.path, DEMO_COLUMNS, "demonstration CSV")
         self.labels = _AppendCsv(self.labels_path, LABEL_COLUMNS, "labels file")
+        self.set_aside: Path | None = None  # where orphaned labels of a deleted CSV went
 
     def check(self) -> None:
         """What ``open`` would refuse, without creating anything."""
@@ -310,7 +313,15 @@ class DemoWriter:
         self.labels.check()
 
     def open(self) -> DemoWriter:
+        self.check()
         self.csv.open()
+        lp = self.labels_path
+        if self.csv.created and lp.exists() and lp.read_bytes().count(b"\n") > 1:
+            # labels of a CSV that is gone (deleted to teach again): they would name rows of
+            # the new file; set them aside rather than mix them in (never delete data)
+            aside = lp.with_name(f"{lp.name}.{time.strftime('%Y%m%dT%H%M%S')}.orphan")
+            os.replace(lp, aside)
+            self.set_aside = aside
         try:
             self.labels.open()
         except CellError:

@@ -134,6 +134,20 @@ def test_existing_csv_with_another_header_is_refused(tmp_path: Path, header: lis
     assert not labels_path(out).exists()
 
 
+def test_labels_of_a_deleted_csv_are_set_aside(tmp_path: Path) -> None:
+    out = tmp_path / "demos.csv"
+    with DemoWriter(out) as w:
+        w.write_label(w.write_demo(*_row(0)), 0, "teach:1", "success")
+    old = labels_path(out).read_text()
+    out.unlink()  # teach again from scratch
+    with DemoWriter(out) as w:
+        w.write_label(w.write_demo(*_row(1)), 0, "teach:2", "failed")
+        assert w.set_aside is not None
+    assert w.set_aside.read_text() == old
+    with open(labels_path(out)) as fh:
+        assert [r["lettuce"] for r in csv.DictReader(fh)] == ["teach:2"]
+
+
 def test_labels_file_with_another_header_is_refused(tmp_path: Path) -> None:
     out = tmp_path / "demos.csv"
     labels_path(out).write_text("row,label\n")
@@ -471,6 +485,26 @@ async def test_no_devices_on_the_bus_names_them() -> None:
 
 
 # ---------------------------------------------------------------------- end to end
+
+@pytest.mark.timeout(120)
+async def test_teach_sim_in_process(tmp_path: Path) -> None:
+    from cellctl.bus import BusConfig
+    from cellctl.config import Config
+    from cellctl.sim_teacher import teach_sim
+    from drivers.simcell import sim_cell
+
+    cfg = Config()
+    async with sim_cell(cfg, rate=10.0, seed=2) as cell:
+        with open_session(BusConfig(connect=list(cell.bus.listen))) as s:
+            rep = await teach_sim(s, Keys(cfg.cell.cell_id), tmp_path / "d.csv", n=3,
+                                  inconsistent=0.0, seed=1, world=cell.world,
+                                  log_dir=tmp_path / "log")
+    assert rep.n_demos == 3 and set(rep.by_label) == {"consistent"}
+    assert rep.n_written == len(load_demos(tmp_path / "d.csv")) >= 2
+    assert rep.labels == labels_path(tmp_path / "d.csv") and len(rep.logs) == 1
+    assert rep.logs[0].exists() and rep.wall_per_demo > 0
+    assert len(rep.demos) == 3 and all(d["sim_outcome"] for d in rep.demos)
+
 
 def _wait_port(port: int, proc: subprocess.Popen[Any], timeout: float = 20.0) -> None:
     import socket
