@@ -101,8 +101,9 @@ async def ensure_policy(opts: EmbeddedOptions, cfg: cfgmod.Config, session: Any,
          f"({opts.inconsistent:.0%} inconsistent) on the teaching batch …")
     t0 = time.monotonic()
     rep = await teach_sim(session, Keys(cfg.cell.cell_id), csv, n=opts.demos,
-                          inconsistent=opts.inconsistent, seed=opts.seed)
-    echo(f"  {getattr(rep, 'n_written', opts.demos)} demonstrations in "
+                          inconsistent=opts.inconsistent, seed=opts.seed, config=cfg,
+                          world=cell.world)
+    echo(f"  {rep.n_written} demonstrations written ({rep.n_success} verified successes) in "
          f"{time.monotonic() - t0:.0f} s → {csv}")
     echo("training the policy (consistency filter, eq. 3; ε-SVR, eq. 4–5) …")
     t0 = time.monotonic()
