@@ -246,10 +246,15 @@ class SimTeleop:
         if not await self.until("the arm at the grasp", self._arrived(plan.position), demo):
             return demo
         self.publish(close=True)
-        seen = {"closing": False}
+        seen = {"closing": False, "session": False}
         target = np.asarray(plan.spt, float)
 
         def squeezed() -> bool:
+            st = self.status
+            if st is not None and st.phase == "closing":
+                seen["session"] = True
+            elif seen["session"]:
+                return True  # the session's close ended by itself (or failed)
             t = self.tactile
             if t is None:
                 return False
