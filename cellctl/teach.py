@@ -103,6 +103,13 @@ class TeachSettings:
     # a held close ends by itself after this long (s of the cell's clock): a teacher who
     # forgets the button must not squeeze for ever
     close_timeout: float = 10.0
+    # finger flex speed of a teleoperated close while a finger is still free (rad/s); the
+    # final speed after contact is [supervisor] close_final_speed, and this is never faster.
+    # A model's close is stopped by the bridge in the same tactile sample; a teacher's by
+    # letting go of the button, a reaction time and a round trip later, and a finger still
+    # closing fast then overshoots (on the sim at 1.0 rad/s 5 of 11 consistent demonstrations
+    # bruised or slipped, at 0.3 rad/s 1 of 11)
+    close_speed: float = 0.3
     # TCP speed while following the teleop pose (mm/s); a STEM controller streams small steps
     follow_speed: float = 250.0
     # a new target closer than this to the last commanded one is not sent (mm / rad): the
@@ -125,6 +132,7 @@ class TeachSettings:
     def __post_init__(self) -> None:
         _num("ceiling_margin", self.ceiling_margin, 0.5, 50.0)
         _num("close_timeout", self.close_timeout, 0.1, 60.0)
+        _num("close_speed", self.close_speed, 1e-3, 10.0)
         _num("follow_speed", self.follow_speed, 1.0, 5000.0)
         _num("deadband_mm", self.deadband_mm, 0.0)
         _num("deadband_rad", self.deadband_rad, 0.0)
@@ -730,7 +738,8 @@ class TeachSession:
         thr = s.pressure_ceiling - self.teach.ceiling_margin
         self._close_flex = float(np.clip(inp.flex, 0.0, 3.2))
         cmd = CloseCommand(thresholds=np.full(3, thr), ceiling=s.pressure_ceiling,
-                           speed=s.close_speed, final_speed=s.close_final_speed,
+                           speed=min(self.teach.close_speed, s.close_speed),
+                           final_speed=min(self.teach.close_speed, s.close_final_speed),
                            timeout=self.teach.close_timeout,
                            preshape=float(np.clip(inp.preshape, 0.0, 3.2)),
                            flex_start=self._close_flex)
