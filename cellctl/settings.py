@@ -128,6 +128,14 @@ class LayoutSettings:
     # release with the lettuce's bottom this far above the place point (mm): the TCP goes to
     # place z + grasp height p_z + this, since the held lettuce hangs p_z below the palm
     place_height: float = 30.0
+    # the hand's reach below the palm (mm): knuckle → fingertip length, and the knuckles'
+    # largest distance from the TCP in the palm plane (ReFlex-like sim hand: 120 mm fingers,
+    # knuckles 45 mm along the closing axis and 25 mm across → 51.5 mm). Closed around a head
+    # the fingertips can hang further below the palm than the head's bottom (measured in the
+    # sim: up to 40 mm below the table plane at the grasp), so the release height clears
+    # max(p_z, the fingers' reach) — a bound that holds for any flex the close ended at
+    finger_length: float = 120.0
+    palm_radius: float = 51.5
     # verify: the lettuce counts as still in the pick area if an object lies within this many
     # mm of where it was (the state's x_a, y_a), so a newly arrived lettuce elsewhere is not it
     pick_radius: float = 90.0
@@ -148,8 +156,9 @@ class LayoutSettings:
         self.place_point = list(_vec("place_point", self.place_point, 3))
         self.home_position = list(_vec("home_position", self.home_position, 3))
         for name in ("place_radius", "pregrasp_height", "lift_height", "place_height",
-                     "pick_radius", "min_object_height"):
+                     "pick_radius", "min_object_height", "finger_length"):
             _positive(name, getattr(self, name))
+        _positive("palm_radius", self.palm_radius, allow_zero=True)
         if not isinstance(self.min_object_pixels, int) or self.min_object_pixels < 1:
             raise ConfigError("min_object_pixels must be an integer >= 1",
                               field="min_object_pixels")

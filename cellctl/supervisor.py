@@ -92,7 +92,7 @@ class HandLike(Protocol):
     async def close_until(self, cmd: CloseCommand, timeout: float | None = None
                           ) -> CloseResult: ...
     async def open(self) -> None: ...
-    async def preshape(self, angle: float) -> None: ...
+    async def preshape(self, angle: float, flex: float | None = None) -> None: ...
     async def stop(self) -> None: ...
     def tactile(self, maxsize: int = 512) -> Any: ...
     def decode(self, sample: Any) -> Any: ...
@@ -801,9 +801,7 @@ class Supervisor:
         ceiling = self.settings.supervisor.pressure_ceiling
         # only the pick area counts: a lettuce already placed (or anything else on the table)
         # must not be mistaken for the next one, so pixels outside it read as empty table
-        mask = (self._pick_mask if self._pick_mask is not None
-                else await asyncio.to_thread(self._pick_area_mask))  # first time: ~10 ms
-        depth = np.where(mask, frame.depth, self._reference.depth)
+        depth = await asyncio.to_thread(self._pick_depth, frame.depth)
         try:
             feats = await asyncio.to_thread(self.features.extract_state, depth,
                                             self._reference.depth, self.camera_model)
@@ -850,7 +848,11 @@ class Supervisor:
         r = np.asarray(a.rotation, dtype=float)
         p = np.asarray(a.position, dtype=float)
         pre = p - r[:, 2] * lay.pregrasp_height  # above p along -d1
-        await self._call("hand", self.hand.preshape(float(np.clip(a.pre, 0.0, 3.2))))
+        # preshape and pre-curl to the finger configuration f before coming down, as the
+        # teacher did: curling in place at the grasp sweeps the fingers into the head at the
+        # position speed (measured on the sim: one finger far past its threshold, bruised)
+        await self._call("hand", self.hand.preshape(float(np.clip(a.pre, 0.0, 3.2)),
+                                                    flex=float(np.clip(a.f, 0.0, 3.2))))
         await self._move(pre, r, s.move_speed, linear=False)
         await self._move(p, r, s.approach_speed, linear=True)
         return "approached"
@@ -907,7 +909,7 @@ class Supervisor:
         lay, s = self.settings.layout, self.settings.supervisor
         r = np.asarray(a.rotation, dtype=float)
         pp = np.asarray(lay.place_point, dtype=float)
-        release = pp + _up(float(a.position[2]) + lay.place_height)
+        release = pp + _up(release_drop(float(a.position[2]), r, lay) + lay.place_height)
         above = release + _up(lay.lift_height)
         await self._move(above, r, s.carry_speed, linear=False)
         await self._move(release, r, s.approach_speed, linear=True)
@@ -988,6 +990,27 @@ class Supervisor:
             self._pick_mask = (x >= a[0]) & (x <= a[1]) & (y >= a[2]) & (y <= a[3])
         return self._pick_mask
 
+    def _pick_depth(self, depth: Any) -> Any:
+        """The frame with everything but the pick area's objects replaced by the reference.
+        Whole objects: a head whose footprint reaches past the area's edge, or whose top is
+        seen there (a 150 mm tall head near y = -250 mm projects ~55 mm outward), is kept in
+        full: cutting it at the edge shortened the state's length by up to 140 mm and moved
+        its centroid by up to 50 mm (measured on the sim's unseen batch)."""
+        import cv2
+
+        assert self._reference is not None
+        mask = self._pick_area_mask()
+        h = np.nan_to_num(self.height(depth), nan=0.0)
+        obj = (h >= self.settings.layout.min_object_height).astype(np.uint8)
+        n, labels = cv2.connectedComponents(obj, connectivity=8)
+        keep = mask.copy()
+        if n > 1:
+            touching = np.unique(labels[mask & (obj > 0)])
+            touching = touching[touching > 0]
+            if touching.size:
+                keep |= np.isin(labels, touching)
+        return np.where(keep, depth, self._reference.depth)
+
     def _object_in(self, h: Any, roi: Any) -> bool:
         lay = self.settings.layout
         region = np.where(roi, h, 0.0)
@@ -1025,6 +1048,17 @@ class _TransitionListener:
 
 def _up(mm: float) -> Any:
     return np.array([0.0, 0.0, mm])
+
+
+def release_drop(grasp_z: float, rotation: Any, layout: Any) -> float:
+    """How far below the TCP the held gripper + lettuce may reach (mm): the head hangs
+    ``grasp_z`` below the palm (its base was on the table at the grasp), and the fingertips at
+    most ``finger_length`` below their knuckles, which sit within ``palm_radius`` of the TCP in
+    the palm plane (lower by that radius × the palm's tilt from level). A bound for any flex."""
+    r = np.asarray(rotation, dtype=float)
+    tilt = float(np.hypot(r[2, 0], r[2, 1]))  # |z| reach of a unit vector in the d2-d3 plane
+    fingers = layout.finger_length + layout.palm_radius * tilt
+    return max(float(grasp_z), fingers)
 
 
 # ---------------------------------------------------------------- assembly helpers for `run`

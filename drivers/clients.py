@@ -86,8 +86,9 @@ class HandClient(_Client):
     async def open(self) -> None:
         await self.command(HandCommand("open"))
 
-    async def preshape(self, angle: float) -> None:
-        await self.command(HandCommand("preshape", preshape=angle))
+    async def preshape(self, angle: float, flex: float | None = None) -> None:
+        """Preshape (rad); with ``flex`` also pre-curl the fingers to it (rad)."""
+        await self.command(HandCommand("preshape", preshape=angle, flex=flex))
 
     async def stop(self) -> None:
         await self.command(HandCommand("stop"))

@@ -184,12 +184,17 @@ class HandCommand(Message):
     verb: str  # "open" | "preshape" | "stop"
     preshape: float = 0.0  # rad, for "preshape"
     speed: float = 1.5  # rad/s
+    # rad, for "preshape": also pre-curl every finger to this flex (the finger configuration
+    # f, set before the approach so the fingers come down around the head); None keeps them
+    flex: float | None = None
 
     def validate(self) -> None:
         if self.verb not in ("open", "preshape", "stop"):
             raise ValueError("verb must be open, preshape or stop")
         _finite("preshape", self.preshape, lo=0.0, hi=3.2)
         _finite("speed", self.speed, lo=1e-3, hi=10.0)
+        if self.flex is not None:
+            _finite("flex", self.flex, lo=0.0, hi=3.2)
 
 
 # ---------------------------------------------------------------- camera

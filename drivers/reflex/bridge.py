@@ -505,6 +505,8 @@ class Bridge:
                                      "stop or open it first", state="closing", verb="preshape")
             flex = ((0.0, 0.0, 0.0) if self.latest is None
                     else tuple(float(f) for f in self.latest.flex))
+            if cmd.flex is not None:
+                flex = (float(cmd.flex),) * 3
             async with self._lock:
                 await self.hand.set_position(flex, float(cmd.preshape))  # type: ignore[arg-type]
         return Ack(cmd.verb, float(self.clock.now()))

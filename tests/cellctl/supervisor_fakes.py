@@ -146,6 +146,7 @@ class FakeHand:
         self.stops = 0
         self.opens = 0
         self.closes: list[Any] = []
+        self.preshapes: list[tuple[float, float | None]] = []
         self.close_reason = "threshold"
         self.edge_ignores = False
         self.stopped = asyncio.Event()
@@ -190,7 +191,8 @@ class FakeHand:
             near_place = np.linalg.norm(self.arm.position[:2] - [550.0, 480.0]) < 50
             self.world.put_down(bool(near_place))
 
-    async def preshape(self, angle: float) -> None:
+    async def preshape(self, angle: float, flex: float | None = None) -> None:
+        self.preshapes.append((angle, flex))
         await self.gate.check("preshape")
 
     async def stop(self) -> None:

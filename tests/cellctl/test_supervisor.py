@@ -6,6 +6,7 @@ import asyncio
 from collections.abc import AsyncIterator
 from typing import Any
 
+import numpy as np
 import pytest
 
 from cellctl.clock import FakeClock
@@ -52,14 +53,17 @@ async def test_cycles_succeed_and_count(rig: Rig, sup: Supervisor) -> None:
     cmd = rig.hand.closes[0]
     assert list(cmd.thresholds) == [25.0, 25.0, 30.0] and cmd.ceiling == 100.0
     assert cmd.flex_start == pytest.approx(0.3) and cmd.preshape == pytest.approx(0.2)
+    # the fingers were preshaped and pre-curled to f before the approach, not at the grasp
+    assert rig.hand.preshapes[0] == pytest.approx((0.2, 0.3))
     # approach: pre-grasp 120 mm above p along -d1, then a linear move down to p
     home, pre, down = rig.arm.moves[0], rig.arm.moves[1], rig.arm.moves[2]
     assert list(home.position) == [350.0, 100.0, 450.0]  # sent home before the first capture
     assert not pre.linear and down.linear
     assert pre.position[2] - down.position[2] == pytest.approx(120.0)
-    # release: the held lettuce hangs p_z (40 mm) below the palm; its bottom 30 mm up
+    # release: the held lettuce hangs p_z (40 mm) below the palm, but the closed fingers may
+    # reach 120 mm below it (top-down palm): their tips end 30 mm above the place point
     release = rig.arm.moves[5]
-    assert release.linear and list(release.position) == pytest.approx([550.0, 480.0, 70.0])
+    assert release.linear and list(release.position) == pytest.approx([550.0, 480.0, 150.0])
     assert rig.arm.stops == 0 and rig.hand.stops == 0
 
 
@@ -332,3 +336,41 @@ async def test_before_cycle_hooks_run_each_cycle_inside_capture(rig: Rig, sup: S
     await sup.start(cycles=2)
     assert await sup.wait_resting(5) == "idle"
     assert seen == [(1, "capture"), (2, "capture")]
+
+
+@pytest.mark.parametrize(("grasp_z", "tilt", "expected"), [
+    (40.0, 0.0, 120.0),  # a low head: the fingers reach further down than its bottom
+    (150.0, 0.0, 150.0),  # a tall head hangs below the fingertips
+    (40.0, 0.3, 120.0 + 51.5 * np.sin(0.3)),  # a tilted palm lowers one knuckle
+])
+def test_release_drop_bounds_fingers_and_head(grasp_z: float, tilt: float,
+                                              expected: float) -> None:
+    from scipy.spatial.transform import Rotation
+
+    from cellctl.geometry import top_grasp_rotation
+    from cellctl.settings import LayoutSettings
+    from cellctl.supervisor import release_drop
+
+    r = Rotation.from_rotvec([tilt, 0.0, 0.0]).as_matrix() @ top_grasp_rotation(0.4)
+    assert release_drop(grasp_z, r, LayoutSettings()) == pytest.approx(expected)
+
+
+def test_release_drop_clears_the_sim_hand_at_any_flex() -> None:
+    """The bound holds for the sim hand's geometry: every flex, preshape and a tilted palm."""
+    from scipy.spatial.transform import Rotation
+
+    from cellctl.geometry import top_grasp_rotation
+    from cellctl.settings import LayoutSettings
+    from cellctl.supervisor import release_drop
+    from drivers.sim.hand import FLEX_MAX, PRESHAPE_MAX, HandGeometry
+
+    geo, lay = HandGeometry(), LayoutSettings()
+    worst = 0.0
+    for tilt in (0.0, 0.15, 0.4):
+        r = Rotation.from_rotvec([0.0, tilt, 0.0]).as_matrix() @ top_grasp_rotation(1.0)
+        bound = release_drop(0.0, r, lay)
+        for flex in np.linspace(0.0, FLEX_MAX, 29):
+            for pre in np.linspace(0.0, PRESHAPE_MAX, 5):
+                tips = geo.tips(np.zeros(3), r, np.full(3, flex), pre)
+                worst = max(worst, float(-tips[:, 2].min()) - bound)
+    assert worst <= 1e-6
