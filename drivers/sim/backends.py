@@ -145,7 +145,9 @@ class SimCamera(Camera):
         if self.world.faults.no_frame:
             raise DeviceTimeout("camera returned no frame (injected fault); check the "
                                 "camera link", device="camera")
-        return self.world.capture(self.clock.now(), color=color)
+        # the scene is fixed on the loop; rendering it (~20 ms wall) runs in a worker thread
+        # so the hand bridge's 40 Hz loop on this event loop is not held up
+        return await asyncio.to_thread(self.world.capture_job(self.clock.now(), color=color))
 
     async def reference(self) -> DepthFrame:
         return self.world.reference()

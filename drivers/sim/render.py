@@ -1,10 +1,10 @@
 """Depth and colour rendering of the sim scene through the same CameraModel the features use.
 
-Depth: per pixel ray cast onto the table plane (z = 0) and the heads' height fields (fixed-point
-iteration along the ray, restricted to each head's pixel box), the gripper as a flat-topped
-disc when it is over the table; then Kinect artefacts from :class:`DepthNoise`. Colour: the
-same geometry seen by a co-located colour camera (Kinect v2 colour intrinsics at half size), a
-green head on a grey table, JPEG-encoded.
+Depth: per pixel ray cast onto the table plane (z = 0) and the heads' height fields (march from
+the head's top plane to its base, then bisection; restricted to each head's pixel box), the
+gripper as a flat-topped disc when it is over the table; then Kinect artefacts from
+:class:`DepthNoise`. Colour: the same geometry seen by a co-located colour camera (Kinect v2
+colour intrinsics at half size), a green head on a grey table, JPEG-encoded.
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ class _Rays:
 
 
 def _cast_lettuce(rays: _Rays, lettuce: Lettuce, pose: LettucePose, depth: Array
-                  ) -> tuple[tuple[slice, slice], Array, Array, Array] | None:
+                  ) -> tuple[tuple[slice, slice], NDArray[np.bool_], Array, Array] | None:
     """Write the head into ``depth``; return (pixel box, pixels it won, height share, u)."""
     a = lettuce.a * 1.25
     b = lettuce.b * (1 + lettuce.narrowing) * 1.25
@@ -72,21 +72,82 @@ def _cast_lettuce(rays: _Rays, lettuce: Lettuce, pose: LettucePose, depth: Array
     if box is None:
         return None
     d = rays.d[box]
-    cz, dz = rays.c[2], d[..., 2]
-    t = (pose.z - cz) / dz  # start where the ray meets the head's base plane
-    h = np.zeros_like(t)
-    q = np.zeros((*t.shape, 3))
-    # Fixed-point iteration t ← depth of the height field where the ray currently is; it
-    # converges on the smooth top and settles within a pixel or two at the steep rim.
-    for _ in range(5):
-        q = pose.to_local(rays.c + t[..., None] * d)
-        h = lettuce.height_local(q[..., 0], q[..., 1])
-        t = (pose.z + h - cz) / dz
+    t, h, q = _march(rays.c, d, lettuce, pose, top)
     hit = h > 0.5
     sub = depth[box]
     closer = hit & (t < sub)
     sub[closer] = t[closer]
     return box, closer, h / max(lettuce.height, 1.0), q[..., 0]
+
+
+MARCH_STEPS = 16  # samples along each ray from the top plane to the base (≤ 11 mm apart)
+BISECT_STEPS = 10  # then bisection of the first crossing: 11 mm / 2¹⁰ ≈ 0.01 mm
+
+
+def _march(c: Array, d: Array, lettuce: Lettuce, pose: LettucePose, top: float
+           ) -> tuple[Array, Array, Array]:
+    """First hit of each ray (camera centre ``c``, directions ``d`` per unit of camera z) with
+    the head's height field: march down from the top plane to the base plane, then bisect the
+    first step where the ray is below the surface. A fixed-point iteration started on the
+    base plane misses every ray that meets a steep wall above a base point outside the
+    footprint (4–7 % of the head's pixels, measured against an exact ray-cast); marching
+    from the top finds them. Returns (camera z of the hit or of the base plane, height at the
+    hit (0 = missed), local point)."""
+    shape = d.shape[:-1]
+    dd = d.reshape(-1, 3)
+    cz, dz = c[2], dd[:, 2]
+    t0 = (top - cz) / dz  # top plane: above every point of the head
+    t1 = (pose.z - cz) / dz  # base plane
+    t_out = t1.copy()
+    h_out = np.zeros(t1.shape)
+    # only rays whose segment between the two planes passes over the footprint's bounding
+    # ellipse can hit (the rest of the pixel box is table)
+    qa = pose.to_local(c + t0[:, None] * dd)[:, :2]
+    qb = pose.to_local(c + t1[:, None] * dd)[:, :2]
+    scale = np.array([lettuce.a * 1.25, lettuce.b * (1 + lettuce.narrowing) * 1.25])
+    pa, pb = qa / scale, qb / scale
+    seg = pb - pa
+    lam = np.clip(-(pa * seg).sum(1) / np.maximum((seg * seg).sum(1), 1e-12), 0.0, 1.0)
+    near = np.hypot(*(pa + lam[:, None] * seg).T) <= 1.0
+    idx = np.nonzero(near)[0]
+    ta, tb, dv = t0[idx], t1[idx], dd[idx]
+
+    def under(tk: Array, rows: NDArray[np.intp]) -> NDArray[np.bool_]:
+        q = pose.to_local(c + tk[:, None] * dv[rows])
+        return np.asarray(cz + tk * dv[rows, 2] <= pose.z + lettuce.height_local(q[:, 0],
+                                                                                    q[:, 1]))
+
+    lo, hi = ta.copy(), tb.copy()
+    found = np.zeros(idx.shape, bool)
+    active = np.arange(idx.size)
+    prev = ta.copy()
+    for k in range(1, MARCH_STEPS):  # the base plane itself is not a hit
+        tk = ta[active] + (tb[active] - ta[active]) * (k / MARCH_STEPS)
+        b = under(tk, active)
+        hit_rows = active[b]
+        lo[hit_rows], hi[hit_rows] = prev[hit_rows], tk[b]
+        found[hit_rows] = True
+        prev[active] = tk
+        active = active[~b]
+    # rays past the last sample: a sliver just over the base (a wall ending on the table)
+    tk = tb[active] - (tb[active] - ta[active]) * 1e-6
+    b = under(tk, active)
+    hit_rows = active[b]
+    lo[hit_rows], hi[hit_rows] = prev[hit_rows], tb[hit_rows]
+    found[hit_rows] = True
+    rows = np.nonzero(found)[0]
+    lo, hi = lo[rows], hi[rows]
+    for _ in range(BISECT_STEPS):
+        mid = 0.5 * (lo + hi)
+        b = under(mid, rows)
+        hi = np.where(b, mid, hi)
+        lo = np.where(b, lo, mid)
+    sel = idx[rows]
+    t_out[sel] = hi
+    # the hit's height from the ray itself (the surface there, within the bisection width)
+    h_out[sel] = cz + hi * dz[sel] - pose.z
+    q = pose.to_local(c + t_out[:, None] * dd)
+    return t_out.reshape(shape), h_out.reshape(shape), q.reshape(*shape, 3)
 
 
 def _cast_gripper(rays: _Rays, pos: Array, depth: Array

@@ -56,6 +56,7 @@ and tactile streams (noise is keyed by frame number and tactile tick).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -576,16 +577,29 @@ class World:
 
     def capture(self, t: float | None = None, color: bool = True) -> DepthFrame:
         """A fresh noisy depth frame (+ colour JPEG) of the scene at ``t``."""
+        return self.capture_job(t, color)()
+
+    def capture_job(self, t: float | None = None, color: bool = True
+                    ) -> Callable[[], DepthFrame]:
+        """:meth:`capture` in two steps: the scene at ``t`` is fixed now (world state, frame
+        number, noise seed); the returned call renders it and touches no world state, so it
+        may run in a worker thread while the hand's 40 Hz loop keeps the event loop (the
+        render, noise and JPEG take ~20 ms of wall time: 200 ms of sim time at rate 10)."""
         t = self._t(t)
         self._update(t)
         self._frame_seq += 1
+        seq = self._frame_seq
         view = self._view(t)
-        rng = np.random.default_rng([self._key, 2, self._frame_seq])
-        depth = self.renderer.depth(view, rng)
-        jpeg = self.renderer.color_jpeg(view) if color else np.zeros(0, np.uint8)
+        rng = np.random.default_rng([self._key, 2, seq])
+        renderer = self.renderer
         w, h = self.cfg.color_size if color else (0, 0)
-        return DepthFrame(stamp=t, seq=self._frame_seq, depth=depth, color_jpeg=jpeg,
-                          color_width=w, color_height=h)
+
+        def render() -> DepthFrame:
+            depth = renderer.depth(view, rng)
+            jpeg = renderer.color_jpeg(view) if color else np.zeros(0, np.uint8)
+            return DepthFrame(stamp=t, seq=seq, depth=depth, color_jpeg=jpeg,
+                              color_width=w, color_height=h)
+        return render
 
     def reference(self) -> DepthFrame:
         """The empty table, rendered once with its own noise (as captured at commissioning)."""

@@ -24,6 +24,8 @@ async def drive(clock: FakeClock, aw: Awaitable[T], step: float = 0.02,
     waited = 0.0
     while not task.done():
         await clock.advance(step)
+        if not task.done():  # the camera renders in a worker thread (wall time)
+            await asyncio.sleep(0.001)
         waited += step
         if waited > limit:
             task.cancel()
@@ -148,9 +150,11 @@ async def test_camera_captures_a_fresh_frame_and_honours_no_frame() -> None:
     cam = devices(c)["camera"]
     f1 = await drive(clock, cam.capture())
     await clock.advance(0.5)
+    t_asked = clock.now()
     f2 = await drive(clock, cam.capture(color=False))
     f1.validate()
-    assert f2.seq == f1.seq + 1 and f2.stamp == pytest.approx(clock.now())
+    # stamped when asked: the render runs in a worker thread while the drive advances time
+    assert f2.seq == f1.seq + 1 and t_asked <= f2.stamp <= t_asked + 0.02 + 1e-9
     assert f1.color_jpeg.size > 0 and f2.color_jpeg.size == 0
     ref = await cam.reference()
     assert ref.reference and ref.depth.shape == f1.depth.shape
