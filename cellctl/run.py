@@ -33,8 +33,11 @@ DEFAULT_MODEL_NAME = "sim-default"
 class EmbeddedOptions:
     # grasp cycles to run on the unseen test batch
     cycles: int = 10
-    # sim time runs this many times faster than wall time
-    rate: float = 10.0
+    # sim time runs this many times faster than wall time. The hand bridge's 40 Hz loop shares
+    # the one event loop with the sim, the nodes and the supervisor: at 10× on a 2-core machine
+    # its samples were up to 140–210 ms (sim) late and closes overshot into bruises; at 5× the
+    # p95 lag stays under one 25 ms sample (measured, see bench/bench_embedded.py)
+    rate: float = 5.0
     # seed of the world (lettuce batch, poses) and of the teacher
     seed: int = 0
     # trained model to use; None = the cached default, taught and trained at first use
@@ -249,7 +252,8 @@ def register(app: Any) -> None:
                                            "without it, the embedded simulated cell"),
         cycles: int | None = typer.Option(None, "--cycles", min=1, help="cycles to run (embedded "
                                           "default 10; with --config: start at once, exit after)"),
-        rate: float = typer.Option(10.0, "--rate", help="embedded: sim time / wall time"),
+        rate: float = typer.Option(EmbeddedOptions.rate, "--rate", help="embedded: sim time / "
+                                   "wall time (higher: the hand bridge falls behind)"),
         seed: int = typer.Option(0, "--seed", help="embedded: world and teacher seed"),
         model: Path | None = typer.Option(None, "--model", help="embedded: a trained model "
                                           "directory instead of the cached default"),
