@@ -111,7 +111,8 @@ async def soak(model_dir: Path, data_dir: Path, cycles: int, rate: float,
             world = cell.world
             world.use_batch("test")
             world.new_scene(0)
-            sup = build(cfg, session, Policy.load(model_dir), clock=cell.clock)
+            policy: Any = Policy.load(model_dir)
+            sup = build(cfg, session, policy, clock=cell.clock)
             sup.machine.max_consecutive_failures = cycles + 1  # measure, do not stop
             n_heads = len(world.batch)
 
