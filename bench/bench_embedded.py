@@ -1,0 +1,90 @@
+"""Embedded cell: how late the hand bridge processes its 40 Hz samples at each sim rate.
+
+Run: ``.venv/bin/python bench/bench_embedded.py [--rates 2 5 10 --cycles 6 --model DIR]``.
+
+The sim world, the three driver nodes, the supervisor and the recorder share one event loop
+in ``cellctl run``'s embedded default; at sim rate R the hand produces 40·R samples per wall
+second. For every sample the bridge handles during a close, its age when handled (bridge clock
+minus the sample's stamp, sim ms) is collected; a late sample means the stop acts on old
+pressure (overshoot, bruising). Printed per rate: p50/p95/p99/max age, the share of samples
+more than two periods (50 ms) late, and the p95 as a ratio to the lowest rate's p95 measured
+in the same run (the baseline). Without ``--model`` a small policy is trained first from
+direct demonstrations (``drivers.sim.demos``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import drivers.reflex.bridge as bridge_mod
+from cellctl import log
+
+AGES: list[float] = []
+_step = bridge_mod.CloseRun.step
+
+
+def _timed_step(self: Any, s: Any, now: float | None = None) -> int:
+    if now is not None and self.phase in (bridge_mod.PRECURL, bridge_mod.CLOSING):
+        AGES.append(now - float(s.stamp))
+    return _step(self, s, now)
+
+
+bridge_mod.CloseRun.step = _timed_step  # type: ignore[method-assign]
+
+
+def train_small(out: Path) -> Path:
+    from cellctl.clock import FakeClock
+    from drivers.sim.demos import direct_demos
+    from drivers.sim.teacher import SimTeacher
+    from drivers.sim.world import World
+    from policies.train import TrainOptions, train
+
+    gen = direct_demos(World.from_options({"seed": 3}, FakeClock()),
+                       SimTeacher(seed=4, inconsistent_share=0.06), 80)
+    train(gen.demos, out, TrainOptions(seed=0))
+    return out
+
+
+async def one_rate(model: Path, rate: float, cycles: int, data_dir: Path) -> dict[str, Any]:
+    from cellctl.run import EmbeddedOptions, run_embedded
+
+    AGES.clear()
+    res = await run_embedded(EmbeddedOptions(cycles=cycles, rate=rate, model=model,
+                                             data_dir=data_dir), echo=lambda _m: None)
+    a = np.array(AGES) * 1000.0
+    st = res["status"]
+    return {"rate": rate, "n": int(a.size), "p50": float(np.percentile(a, 50)),
+            "p95": float(np.percentile(a, 95)), "p99": float(np.percentile(a, 99)),
+            "max": float(a.max()), "late": float((a > 50.0).mean()),
+            "ok": f"{st['successes']}/{st['cycle_count']}", "wall": res["wall_s"]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--rates", type=float, nargs="+", default=[2.0, 5.0, 10.0])
+    ap.add_argument("--cycles", type=int, default=6)
+    ap.add_argument("--model", type=Path, default=None)
+    args = ap.parse_args()
+    log.configure(level="error")
+    with tempfile.TemporaryDirectory() as tmp:
+        model = args.model or train_small(Path(tmp) / "model")
+        rows = [asyncio.run(one_rate(model, r, args.cycles, Path(tmp) / f"r{r:g}"))
+                for r in sorted(args.rates)]
+    base = rows[0]["p95"]
+    print("bridge sample age during closes (sim ms); baseline = rate "
+          f"{rows[0]['rate']:g} p95 {base:.1f} ms")
+    for r in rows:
+        print(f"rate {r['rate']:>4g}: n {r['n']:5d}  p50 {r['p50']:6.1f}  p95 {r['p95']:6.1f}"
+              f"  p99 {r['p99']:6.1f}  max {r['max']:6.1f}  >50 ms {r['late']:6.1%}"
+              f"  p95/baseline {r['p95'] / max(base, 1e-9):5.2f}  successes {r['ok']}"
+              f"  wall {r['wall']:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
