@@ -9,9 +9,23 @@ from typing import Any
 import structlog
 
 
+class _Stdout:
+    """Whatever ``sys.stdout`` is at the time of each write (test runners and daemons swap it;
+    a logger holding the old, closed file would fail on its next line)."""
+
+    def write(self, text: str) -> int:
+        return sys.stdout.write(text)
+
+    def flush(self) -> None:
+        sys.stdout.flush()
+
+    def isatty(self) -> bool:
+        return sys.stdout.isatty()
+
+
 def configure(level: str = "info", json: bool | None = None, stream: Any = None) -> None:
     """JSON lines when not on a terminal (the service), readable console lines on a terminal."""
-    stream = stream or sys.stdout
+    stream = stream or _Stdout()
     if json is None:
         json = not stream.isatty()
     renderer: Any = (structlog.processors.JSONRenderer() if json
@@ -33,3 +47,9 @@ def configure(level: str = "info", json: bool | None = None, stream: Any = None)
 
 def get(name: str, **bound: Any) -> Any:
     return structlog.get_logger(name).bind(**bound)
+
+
+if not structlog.is_configured():
+    # A sane default before any CLI verb picks its level: never bind a logger to a stream that
+    # may be swapped and closed later.
+    configure()
