@@ -1008,7 +1008,10 @@ class Supervisor:
             touching = np.unique(labels[mask & (obj > 0)])
             touching = touching[touching > 0]
             if touching.size:
-                keep |= np.isin(labels, touching)
+                # grown by a few pixels: the edge's flying pixels and low rim belong to it too
+                grown = cv2.dilate(np.isin(labels, touching).astype(np.uint8),
+                                   np.ones((9, 9), np.uint8))
+                keep |= grown > 0
         return np.where(keep, depth, self._reference.depth)
 
     def _object_in(self, h: Any, roi: Any) -> bool:

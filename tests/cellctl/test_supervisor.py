@@ -374,3 +374,36 @@ def test_release_drop_clears_the_sim_hand_at_any_flex() -> None:
                 tips = geo.tips(np.zeros(3), r, np.full(3, flex), pre)
                 worst = max(worst, float(-tips[:, 2].min()) - bound)
     assert worst <= 1e-6
+
+
+def test_pick_depth_keeps_whole_heads_and_drops_the_placed_one() -> None:
+    """A head reaching past the pick area's edge is kept whole (cutting it shortened the state
+    by up to 140 mm); a head lying at the place point is replaced by the reference."""
+    from cellctl.config import from_dict
+    from drivers.sim.lettuce import LettucePose
+    from drivers.sim.world import World
+    from policies import features
+
+    world = World.from_options({"seed": 0}, FakeClock())
+    world.use_batch("test")
+    ref = world.reference()
+    sup = Supervisor(from_dict({"cell": {"cell_id": "t"}}, source="<test>"), None,
+                     Rig().policy, features=features, camera_model=world.camera,
+                     **{k: v for k, v in Rig().kwargs().items()
+                        if k not in ("features", "camera_model")})
+    sup._reference = ref
+    # a long head across the pick area's far edge (y_min = -250 mm), seen obliquely
+    world.new_scene(4, t=0.0, pose=LettucePose(650.0, -200.0, 1.3, 0.0))
+    depth = world.capture(t=0.0, color=False).depth
+    whole = features.extract_state(depth, ref.depth, world.camera).state
+    kept = features.extract_state(sup._pick_depth(depth), ref.depth, world.camera).state
+    assert np.allclose(kept, whole)
+    cut = features.extract_state(np.where(sup._pick_area_mask(), depth, ref.depth),
+                                 ref.depth, world.camera).state
+    assert whole[4] - cut[4] > 30.0  # the edge cut this head short (length, mm)
+    # the same head lying at the place point is not in the pick area at all
+    world.new_scene(4, t=0.0, pose=LettucePose(550.0, 480.0, 0.0, 0.0))
+    depth = world.capture(t=0.0, color=False).depth
+    with pytest.raises(features.FeatureError) as err:
+        features.extract_state(sup._pick_depth(depth), ref.depth, world.camera)
+    assert err.value.reason == "no_object"
