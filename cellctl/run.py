@@ -65,6 +65,11 @@ class EmbeddedOptions:
 
 def embedded_config(opts: EmbeddedOptions) -> cfgmod.Config:
     data: dict[str, Any] = {"cell": {"cell_id": "sim1", "data_dir": str(opts.data_dir)}}
+    # The bridge's stall watchdog (0.2 s by default, a frozen hand on a real bridge) runs on
+    # sim time here, where a wall-time hiccup of the shared host is multiplied by the rate: a
+    # 40 ms pause at 5x faulted a soak mid-close. In one process the hand cannot freeze apart
+    # from the loop, so allow 100 ms of wall time.
+    data["hand"] = {"node": {"stall_timeout": max(0.2, 0.1 * opts.rate)}}
     for k, v in opts.overrides.items():
         data[k] = v
     return cfgmod.from_dict(data, source="<embedded default>")
