@@ -67,11 +67,6 @@ class SupervisorSettings:
     close_final_speed: float = 0.3
     # the bridge gives up closing after this long without reaching a threshold (s)
     close_give_up: float = 4.0
-    # after the release, wait (at most open_wait s) until every finger's flex is at most
-    # open_flex rad before moving away: the open command returns at once, and retreating
-    # with the fingers still closed drags them through the released head
-    open_wait: float = 1.5
-    open_flex: float = 0.15
     # TCP speeds (mm/s): free moves, the final linear approach and lift, the carry
     move_speed: float = 250.0
     approach_speed: float = 80.0
@@ -91,8 +86,7 @@ class SupervisorSettings:
                      "lift_timeout", "place_timeout", "verify_timeout", "stopping_timeout",
                      "watch_grace", "tactile_stale", "min_threshold", "close_speed",
                      "close_final_speed",
-                     "close_give_up", "open_wait", "open_flex", "move_speed",
-                     "approach_speed", "carry_speed",
+                     "close_give_up", "move_speed", "approach_speed", "carry_speed",
                      "ready_timeout", "stop_deadline"):
             _positive(name, getattr(self, name))
         _positive("pressure_ceiling", self.pressure_ceiling)

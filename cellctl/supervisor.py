@@ -914,27 +914,9 @@ class Supervisor:
         await self._move(above, r, s.carry_speed, linear=False)
         await self._move(release, r, s.approach_speed, linear=True)
         await self._call("hand", self.hand.open())
-        await self._fingers_open()
         await self._move(above, r, s.approach_speed, linear=True)
         await self._go_home()
         return "placed"
-
-    async def _fingers_open(self) -> None:
-        """Until the hand's samples show the fingers open (the open command is acknowledged
-        at once; the fingers take ~0.5 s). Retreating with them still closed dragged them up
-        through the released head: 3 of 5 bruises in 70 embedded cycles came after the
-        release. Bounded by ``open_wait``; skipped when no tactile stream is seen."""
-        s = self.settings.supervisor
-        start = self.clock.now()
-        while self.clock.now() - start < s.open_wait:
-            smp = self._last_tactile
-            fresh = self.clock.now() - self._last_tactile_at <= s.tactile_stale
-            if smp is None or not fresh:
-                return
-            if float(np.max(np.asarray(smp.flex, dtype=float))) <= s.open_flex:
-                return
-            await self.clock.sleep(0.025)
-        self._emit("warning", "fingers_not_open", wait_s=s.open_wait)
 
     async def _go_home(self) -> None:
         await self._move(self.settings.layout.home_position, top_grasp_rotation(0.0),

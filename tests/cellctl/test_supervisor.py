@@ -408,24 +408,3 @@ def test_pick_depth_keeps_whole_heads_and_drops_the_placed_one() -> None:
         features.extract_state(sup._pick_depth(depth), ref.depth, world.camera)
     assert err.value.reason == "no_object"
 
-
-async def test_release_waits_for_the_fingers_to_open(sup: Supervisor) -> None:
-    """The open command is acknowledged at once: the supervisor retreats only once the hand's
-    samples show the fingers open (or after open_wait, with a warning)."""
-    from types import SimpleNamespace
-
-    clock: FakeClock = sup.fake_clock  # type: ignore[attr-defined]
-    sup._last_tactile = SimpleNamespace(flex=np.array([0.9, 0.9, 0.8]))
-    sup._last_tactile_at = clock.now()
-    waiting = asyncio.create_task(sup._fingers_open())
-    for _ in range(4):
-        sup._last_tactile_at = clock.now()
-        await clock.advance(0.025)
-    assert not waiting.done()
-    sup._last_tactile = SimpleNamespace(flex=np.array([0.1, 0.05, 0.0]))
-    sup._last_tactile_at = clock.now()
-    await clock.advance(0.05)
-    await asyncio.wait_for(waiting, 1.0)
-    # no fresh tactile stream (a hand that reports nothing): no wait at all
-    sup._last_tactile_at = clock.now() - 10.0
-    await asyncio.wait_for(sup._fingers_open(), 1.0)
