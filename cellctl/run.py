@@ -45,7 +45,11 @@ class EmbeddedOptions:
     # where recordings and the cached default model go (per cell, per run)
     data_dir: Path = Path("runs")
     # demonstrations the simulated teacher gives when the default model is trained
-    demos: int = 120
+    demos: int = 200
+    # how the first-use demonstrations are given: "direct" = the sim teacher's intended grasps on
+    # rendered scenes of the teaching batch (seconds); "teleop" = the teacher drives the teleop
+    # topic through `cellctl teach` over the bus (the full path; minutes)
+    teacher: str = "direct"
     # share of the teacher's demonstrations that go wrong (paper: 28 of 525 ≈ 5 %)
     inconsistent: float = 0.06
     # extra TOML sections (e.g. [supervisor], [sim]) layered over the embedded defaults
@@ -59,6 +63,8 @@ class EmbeddedOptions:
         if self.demos < 20:
             raise cfgmod.ConfigError("--demos must be >= 20 (the folds need them)",
                                      field="demos")
+        if self.teacher not in ("direct", "teleop"):
+            raise cfgmod.ConfigError("--teacher must be direct or teleop", field="teacher")
         if not 0.0 <= self.inconsistent < 0.5:
             raise cfgmod.ConfigError("--inconsistent must be in [0, 0.5)", field="inconsistent")
 
@@ -76,8 +82,8 @@ def embedded_config(opts: EmbeddedOptions) -> cfgmod.Config:
 
 
 def default_model_dir(opts: EmbeddedOptions, cell_id: str) -> Path:
-    return (opts.data_dir / cell_id / "models" /
-            f"{DEFAULT_MODEL_NAME}-seed{opts.seed}-n{opts.demos}-i{opts.inconsistent:g}")
+    return (opts.data_dir / cell_id / "models" / f"{DEFAULT_MODEL_NAME}-{opts.teacher}-"
+            f"seed{opts.seed}-n{opts.demos}-i{opts.inconsistent:g}")
 
 
 async def ensure_policy(opts: EmbeddedOptions, cfg: cfgmod.Config, session: Any, cell: Any,
@@ -94,8 +100,6 @@ async def ensure_policy(opts: EmbeddedOptions, cfg: cfgmod.Config, session: Any,
             return Policy.load(target)
         except PolicyError as err:
             echo(f"cached default model unusable ({err.message}); teaching and training anew")
-    from cellctl.keys import Keys
-    from cellctl.sim_teacher import teach_sim
     from policies.dataset import load_demos
     from policies.train import TrainOptions, train
 
@@ -104,15 +108,22 @@ async def ensure_policy(opts: EmbeddedOptions, cfg: cfgmod.Config, session: Any,
     csv = demo_dir / f"{target.name}.csv"
     if csv.exists():
         csv.unlink()  # a half set from an interrupted first run: teach it again whole
-    cell.world.use_batch("teach")
     echo(f"first run: the simulated teacher gives {opts.demos} demonstrations "
-         f"({opts.inconsistent:.0%} inconsistent) on the teaching batch …")
+         f"({opts.inconsistent:.0%} inconsistent, {opts.teacher}) on the teaching batch …")
     t0 = time.monotonic()
-    rep = await teach_sim(session, Keys(cfg.cell.cell_id), csv, n=opts.demos,
-                          inconsistent=opts.inconsistent, seed=opts.seed, config=cfg,
-                          world=cell.world)
-    echo(f"  {rep.n_written} demonstrations written ({rep.n_success} verified successes) in "
-         f"{time.monotonic() - t0:.0f} s → {csv}")
+    if opts.teacher == "teleop":
+        from cellctl.keys import Keys
+        from cellctl.sim_teacher import teach_sim
+
+        cell.world.use_batch("teach")
+        rep = await teach_sim(session, Keys(cfg.cell.cell_id), csv, n=opts.demos,
+                              inconsistent=opts.inconsistent, seed=opts.seed, config=cfg,
+                              world=cell.world)
+        echo(f"  {rep.n_written} demonstrations written ({rep.n_success} verified successes) "
+             f"in {time.monotonic() - t0:.0f} s → {csv}")
+    else:
+        n = await asyncio.to_thread(write_direct_demos, opts, csv)
+        echo(f"  {n} demonstrations in {time.monotonic() - t0:.0f} s → {csv}")
     echo("training the policy (consistency filter, eq. 3; ε-SVR, eq. 4–5) …")
     t0 = time.monotonic()
     demos = load_demos(csv)
@@ -120,6 +131,28 @@ async def ensure_policy(opts: EmbeddedOptions, cfg: cfgmod.Config, session: Any,
     echo(f"  kept {report.get('n_kept')} of {report.get('n_demos')} demonstrations, trained in "
          f"{time.monotonic() - t0:.0f} s → {target}")
     return Policy.load(target)
+
+
+def write_direct_demos(opts: EmbeddedOptions, csv: Path) -> int:
+    """The sim teacher's grasps on the teaching batch of a world with the run's seed (the same
+    heads the cell's world holds; the cycles then run on its unseen test batch), written as a
+    demonstration CSV (+ labels) exactly as `cellctl teach` writes them."""
+    from cellctl.clock import FakeClock
+    from cellctl.teach import DemoWriter
+    from drivers.sim.demos import direct_demos
+    from drivers.sim.teacher import SimTeacher
+    from drivers.sim.world import World
+
+    world = World.from_options({"seed": opts.seed}, FakeClock())
+    gen = direct_demos(world, SimTeacher(seed=opts.seed + 1,
+                                         inconsistent_share=opts.inconsistent), opts.demos)
+    with DemoWriter(csv) as writer:
+        for i, label in enumerate(gen.labels):
+            row = writer.write_demo(gen.demos.states[i], gen.demos.actions[i])
+            # outcome "" : a direct demonstration is not executed, so nothing was verified
+            writer.write_label(row, i, str(gen.lettuces[i]), "", teacher_label=label,
+                               reason="direct")
+    return len(gen.labels)
 
 
 async def run_embedded(opts: EmbeddedOptions, echo: Any = print) -> dict[str, Any]:
@@ -221,7 +254,8 @@ async def run_configured(config_path: Path, cycles: int | None) -> dict[str, Any
 
 
 def main(config: Path | None, cycles: int | None, rate: float, seed: int, model: Path | None,
-         data_dir: Path, demos: int, inconsistent: float, as_json: bool) -> None:
+         data_dir: Path, demos: int, inconsistent: float, as_json: bool,
+         teacher: str = EmbeddedOptions.teacher) -> None:
     import typer
 
     cell_log.configure(level="warning" if config is None else "info")
@@ -230,7 +264,8 @@ def main(config: Path | None, cycles: int | None, rate: float, seed: int, model:
         typer.echo(json.dumps(result.get("status", result), indent=2, default=str))
         return
     opts = EmbeddedOptions(cycles=cycles or 10, rate=rate, seed=seed, model=model,
-                           data_dir=data_dir, demos=demos, inconsistent=inconsistent)
+                           data_dir=data_dir, demos=demos, inconsistent=inconsistent,
+                           teacher=teacher)
 
     def echo(msg: str) -> None:
         if not as_json:
@@ -264,11 +299,16 @@ def register(app: Any) -> None:
                                           "directory instead of the cached default"),
         data_dir: Path = typer.Option(Path("runs"), "--data-dir", help="embedded: recordings, "
                                       "demonstrations and the cached default model"),
-        demos: int = typer.Option(120, "--demos", help="embedded: demonstrations the sim "
-                                  "teacher gives when the default model is trained"),
+        demos: int = typer.Option(EmbeddedOptions.demos, "--demos", help="embedded: "
+                                  "demonstrations the sim teacher gives when the default model "
+                                  "is trained"),
+        teacher: str = typer.Option(EmbeddedOptions.teacher, "--teacher", help="embedded: "
+                                    "first-use demonstrations 'direct' (the sim teacher's "
+                                    "grasps on rendered scenes, seconds) or 'teleop' (through "
+                                    "the teleop topic and `cellctl teach`, minutes)"),
         inconsistent: float = typer.Option(0.06, "--inconsistent", help="embedded: share of "
                                            "inconsistent demonstrations"),
         as_json: bool = typer.Option(False, "--json", help="print the result as JSON"),
     ) -> None:
         """Run the cell: the embedded simulated cell by default, or --config for a real one."""
-        main(config, cycles, rate, seed, model, data_dir, demos, inconsistent, as_json)
+        main(config, cycles, rate, seed, model, data_dir, demos, inconsistent, as_json, teacher)
