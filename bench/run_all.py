@@ -22,6 +22,7 @@ BENCHES: list[tuple[str, list[str], list[str]]] = [
     ("bench_policy.py", [], ["--demos", "200", "--naive-demos", "100"]),
     ("bench_bridge.py", [], ["--samples", "200", "--reps", "3", "--closes", "50"]),
     ("bench_supervisor.py", [], ["--cycles", "8"]),
+    ("bench_embedded.py", [], ["--rates", "2", "5", "--cycles", "3"]),
 ]
 
 
