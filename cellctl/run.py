@@ -173,7 +173,7 @@ async def run_embedded(opts: EmbeddedOptions, echo: Any = print) -> dict[str, An
                 echo(f"cell {cfg.cell.cell_id} on {cell.bus.listen[0]} (try: cellctl status "
                      f"--cell {cfg.cell.cell_id} --connect {cell.bus.listen[0]}); running "
                      f"{opts.cycles} cycles at {opts.rate:g}× sim time …")
-                await wait_devices(sup, timeout=15.0)
+                await sup.wait_devices(timeout=15.0)
                 t0 = time.monotonic()
                 try:
                     status = await sup.run_cycles(opts.cycles)
@@ -184,19 +184,6 @@ async def run_embedded(opts: EmbeddedOptions, echo: Any = print) -> dict[str, An
     summaries = [summarize(f) for f in files if Path(f).exists()]
     return {"status": status, "wall_s": wall, "recordings": [str(f) for f in files],
             "summaries": summaries, "model_checksum": str(getattr(policy, "checksum", ""))}
-
-
-async def wait_devices(sup: Any, timeout: float) -> None:
-    """Until every device's liveliness token has been seen (wall time)."""
-    from cellctl.errors import DeviceTimeout
-
-    deadline = time.monotonic() + timeout
-    while not all(sup.alive.values()):
-        if time.monotonic() > deadline:
-            missing = [d for d, up in sup.alive.items() if not up]
-            raise DeviceTimeout(f"device(s) {', '.join(missing)} did not appear on the bus "
-                                f"within {timeout:.0f} s", device=",".join(missing))
-        await asyncio.sleep(0.05)
 
 
 def summary_lines(result: dict[str, Any]) -> list[str]:
@@ -246,7 +233,7 @@ async def run_configured(config_path: Path, cycles: int | None) -> dict[str, Any
         async with sup:
             server = CommandServer(session, sup)
             try:
-                await wait_devices(sup, timeout=sup.settings.supervisor.ready_timeout)
+                await sup.wait_devices(timeout=sup.settings.supervisor.ready_timeout)
                 status = await sup.run_cycles(cycles)
             finally:
                 server.close()

@@ -493,6 +493,20 @@ class Supervisor:
             return self.state
         return await asyncio.wait_for(_wait(), timeout)
 
+    async def wait_devices(self, timeout: float | None = None) -> None:
+        """Wait (wall time) until every device's liveliness token has been seen; a
+        DeviceTimeout names the missing ones."""
+        async def _wait() -> None:
+            while not all(self.alive.values()):
+                await self._changed.wait()
+        try:
+            await asyncio.wait_for(_wait(), timeout)
+        except TimeoutError:
+            missing = [d for d, up in self.alive.items() if not up]
+            raise DeviceTimeout(f"device(s) {', '.join(missing)} did not appear on the bus "
+                                f"within {timeout:.0f} s; start their drivers and check the bus",
+                                device=",".join(missing)) from None
+
     async def wait_resting(self, timeout: float | None = None) -> str:
         return await self.wait_state("idle", "fault", "aborted", timeout=timeout)
 
@@ -684,6 +698,7 @@ class Supervisor:
             else:
                 self._emit("warning", "device_lost", device=device)
             self._publish({"kind": "device", "device": device, "alive": alive})
+            self._pulse()
             if self.machine.all_devices_present and not self._ready_sent:
                 self._ready_sent = True
                 self.health.ready("devices present")

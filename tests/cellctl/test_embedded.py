@@ -18,7 +18,7 @@ from typing import Any
 import pytest
 
 from cellctl.clock import FakeClock
-from cellctl.run import EmbeddedOptions, embedded_config, run_embedded, summary_lines, wait_devices
+from cellctl.run import EmbeddedOptions, embedded_config, run_embedded, summary_lines
 from drivers.sim.demos import direct_demos
 from drivers.sim.teacher import SimTeacher
 from drivers.sim.world import World
@@ -129,6 +129,6 @@ async def soak(model_dir: Path, data_dir: Path, cycles: int, rate: float,
             sup.before_cycle.append(fresh)
             sup.event_hooks.append(record)
             async with sup:
-                await wait_devices(sup, 15.0)
+                await sup.wait_devices(15.0)
                 await asyncio.wait_for(sup.run_cycles(cycles), timeout=cycles * 60.0)
     return rows

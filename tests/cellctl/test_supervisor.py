@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from cellctl.clock import FakeClock
-from cellctl.errors import CommandRefused, ProtectiveStop
+from cellctl.errors import CommandRefused, DeviceTimeout, ProtectiveStop
 from cellctl.settings import Settings, SupervisorSettings
 from cellctl.supervisor import Supervisor
 from tests.cellctl.supervisor_fakes import Rig, device_error
@@ -408,3 +408,18 @@ def test_pick_depth_keeps_whole_heads_and_drops_the_placed_one() -> None:
         features.extract_state(sup._pick_depth(depth), ref.depth, world.camera)
     assert err.value.reason == "no_object"
 
+
+
+async def test_wait_devices_wakes_on_presence_and_names_the_missing() -> None:
+    rig = Rig()
+    async with Supervisor(rig.config, None, rig.policy, clock=FakeClock(),
+                          **rig.kwargs()) as sup:
+        rig.presence.set("arm", True)
+        with pytest.raises(DeviceTimeout, match="hand, camera"):
+            await sup.wait_devices(0.2)
+        waiter = asyncio.create_task(sup.wait_devices(5.0))
+        await asyncio.sleep(0.05)
+        assert not waiter.done()
+        rig.presence.set("hand", True)
+        rig.presence.set("camera", True)
+        await asyncio.wait_for(waiter, 1.0)
