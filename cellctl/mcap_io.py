@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import statistics
 from collections import Counter, defaultdict
 from collections.abc import Iterator
@@ -26,6 +25,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from cellctl.errors import DataError
+from cellctl.fsutil import atomic_file
 
 CYCLE_TOPIC = "/cell/cycle"
 
@@ -80,14 +80,13 @@ def recover(path: str | Path, output: str | Path | None = None) -> RecoverResult
     except OSError as err:
         raise DataError(f"cannot read recording {src}: {err.strerror}", path=str(src)) from err
     result = RecoverResult(source=str(src), output=str(out))
-    tmp = out.with_name(out.name + ".tmp")
     with f:
         magic = f.read(8)
         if magic != b"\x89MCAP0\r\n":
             raise DataError(f"{src} is not an MCAP file (bad magic); nothing to recover",
                             path=str(src))
         f.seek(0)
-        with open(tmp, "wb") as g:
+        with atomic_file(out, "wb") as g:
             writer = Writer(g, compression=CompressionType.ZSTD)
             started = False
             schema_ids: dict[int, int] = {}
@@ -133,9 +132,6 @@ def recover(path: str | Path, output: str | Path | None = None) -> RecoverResult
             if not started:
                 writer.start(profile="", library="cellctl recover")
             writer.finish()
-            g.flush()
-            os.fsync(g.fileno())
-    os.replace(tmp, out)
     result.topics = dict(topics)
     return result
 

@@ -61,6 +61,7 @@ from cellctl import log as cell_log
 from cellctl.bus import PRIO_CONTROL, Inbox, Liveliness, publisher
 from cellctl.clock import Clock, WallClock
 from cellctl.errors import CellError, ConfigError, DataError, DeviceError, ProtectiveStop
+from cellctl.fsutil import atomic_file
 from cellctl.geometry import d_from_rotation, top_grasp_rotation
 from cellctl.keys import DEVICES, Keys
 from cellctl.settings import Settings
@@ -172,15 +173,6 @@ class TeachStatus(Message):
 
 # ---------------------------------------------------------------------- durable CSV writer
 
-def _fsync_dir(path: Path) -> None:
-    with contextlib.suppress(OSError):
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
 class _AppendCsv:
     """An append-only CSV with a fixed header: created atomically (temp + os.replace), every
     row flushed and fsynced, a torn last line (crash mid-write) cut off on open."""
@@ -227,19 +219,12 @@ class _AppendCsv:
 
     def _create(self) -> None:
         p = self.path
-        tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
         try:
-            with open(tmp, "w", encoding="utf-8", newline="") as fh:
+            with atomic_file(p, "w", encoding="utf-8", newline="") as fh:
                 csv.writer(fh, lineterminator="\n").writerow(self.header)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, p)
         except OSError as err:
-            with contextlib.suppress(OSError):
-                tmp.unlink()
             raise DataError(f"cannot write {self.what} {p}: {err.strerror}; choose a writable "
                             "--out", path=str(p)) from err
-        _fsync_dir(p.parent)
 
     def _read_checked(self) -> bytes:
         p = self.path

@@ -14,7 +14,6 @@ from __future__ import annotations
 import csv
 import math
 import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cellctl.errors import DataError
+from cellctl.fsutil import atomic_file
 from policies.columns import ACTION_COLUMNS, DEMO_COLUMNS, N_ACTION, N_STATE, STATE_COLUMNS
 
 Array = NDArray[np.float64]
@@ -276,16 +276,8 @@ def _write_csv(path: str | os.PathLike[str], columns: Sequence[str], values: Arr
     parent = p.parent if str(p.parent) else Path(".")
     if not parent.is_dir():
         raise DataError(f"cannot write {p}: directory {parent} does not exist", path=str(p))
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=parent)
-    try:
-        with os.fdopen(fd, "w", newline="", encoding="utf-8") as fh:
-            w = csv.writer(fh, lineterminator="\n")
-            w.writerow(columns)
-            for r in values:
-                w.writerow([repr(float(v)) for v in r])
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_file(p, "w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(columns)
+        for r in values:
+            w.writerow([repr(float(v)) for v in r])

@@ -19,8 +19,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import importlib
-import os
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Any
@@ -31,6 +29,7 @@ from numpy.typing import NDArray
 
 from cellctl.config import build
 from cellctl.errors import DeviceError, DeviceTimeout
+from cellctl.fsutil import atomic_file
 from drivers.base import REGISTRY, BackendContext, Camera
 from drivers.kinect.config import KinectConfig
 from drivers.messages import DepthFrame
@@ -98,17 +97,8 @@ def save_reference(depth: NDArray[np.uint16], path: str | Path) -> Path:
     else:
         raise ValueError(f"reference path must end in .npy or .png, got {p.name}")
     p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+    with atomic_file(p, "wb") as f:
+        f.write(data)
     return p
 
 
