@@ -385,9 +385,18 @@ class TeachSession:
             await self.hand.stop()
         except CellError as err:
             self.log.warning("hand_stop_failed", error=err.message)
-        if self._close_task is not None:
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._close_task
+        task = self._close_task
+        if task is None:
+            return
+        try:
+            # wait, not ``await task``: a cancel of this session must reach the caller, not be
+            # taken for the close task's own end (``suppress(CancelledError)`` lost it)
+            await asyncio.wait({task})
+        except asyncio.CancelledError:
+            task.cancel()  # the teach session is going away: its close goes with it
+            raise
+        if not task.cancelled():
+            task.result()  # an error that is not the hand's (_run_close logs those) propagates
 
     async def _record_grasp(self) -> None:
         d = self._demo

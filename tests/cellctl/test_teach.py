@@ -650,3 +650,40 @@ def test_teach_command_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     assert not labels_path(out).exists()
     err = capsys.readouterr().err
     assert err.startswith("error: ") and match in err, err
+
+
+class _HandThatWillNotStop(FakeHand):
+    """A hand whose close does not end on stop (a lost reply): the teacher's stop waits."""
+
+    async def stop(self) -> None:
+        self.calls.append("stop")
+
+
+async def test_a_cancel_while_the_close_is_being_stopped_reaches_the_caller(tmp_path: Path
+                                                                            ) -> None:
+    ts, _arm, hand, *_ = _session(tmp_path)
+    ts.hand = hand = _HandThatWillNotStop()
+    ts._close_task = close = asyncio.create_task(hand.close_until(None))
+    stopping = asyncio.create_task(ts._stop_close())
+    for _ in range(3):
+        await asyncio.sleep(0)
+    assert hand.calls == ["close", "stop"] and not stopping.done()
+    stopping.cancel()
+    # the old code awaited the close under suppress(CancelledError): the cancel went into the
+    # close task, its CancelledError was swallowed, and _stop_close returned as if nothing happened
+    with pytest.raises(asyncio.CancelledError):
+        await stopping
+    assert stopping.cancelled()
+    await asyncio.sleep(0)
+    assert close.cancelled()  # and the close it waited for does not outlive the session
+
+
+async def test_an_error_of_the_close_task_still_reaches_the_teacher(tmp_path: Path) -> None:
+    ts, *_ = _session(tmp_path)
+
+    async def broken() -> None:
+        raise RuntimeError("bug in the close")
+
+    ts._close_task = asyncio.create_task(broken())
+    with pytest.raises(RuntimeError, match="bug in the close"):
+        await ts._stop_close()
