@@ -46,6 +46,7 @@ def _register() -> None:
     _flags_read_as_flags()
     from cellctl import doctor, ops_cli, teach_cli
     from cellctl import run as run_cli
+    from cellctl.experiment import cli as experiment_cli
     from cellctl.security import cli as security_cli
     from cellctl.teleop import cli as teleop_cli
     from drivers import cli as drivers_cli
@@ -59,6 +60,7 @@ def _register() -> None:
     security_cli.register(app)
     teleop_cli.register(app)
     doctor.register(app)
+    experiment_cli.register(app)
 
 
 def main(argv: list[str] | None = None) -> int:

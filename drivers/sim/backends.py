@@ -194,8 +194,15 @@ class SimCamera(Camera):
             raise DeviceTimeout("camera returned no frame (injected fault); check the "
                                 "camera link", device="camera")
         # the scene is fixed on the loop; rendering it (~20 ms wall) runs in a worker thread
-        # so the hand bridge's 40 Hz loop on this event loop is not held up
-        return await asyncio.to_thread(self.world.capture_job(self.clock.now(), color=color))
+        # so the hand bridge's 40 Hz loop on this event loop is not held up, and sim time
+        # stands meanwhile on a clock that can pause (drivers/sim/clock.py: the render is the
+        # sim's cost, not the camera's)
+        job = self.world.capture_job(self.clock.now(), color=color)
+        paused = getattr(self.clock, "paused", None)
+        if paused is None:
+            return await asyncio.to_thread(job)
+        with paused():
+            return await asyncio.to_thread(job)
 
     async def reference(self) -> DepthFrame:
         return self.world.reference()

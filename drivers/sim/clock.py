@@ -15,6 +15,12 @@ paused, not skipped). A bridge that stops asking while the rest of the process r
 (cancelled, crashed, frozen on purpose) lets the clock go after ``release`` s of that, so
 watchdogs that run on sim time still fire; a whole process frozen by its host (measured: 2 s
 once on the shared machine) does not count, since nothing, the bridge included, ran meanwhile.
+
+The sim camera's render is the sim's own cost, not the camera's (a real Kinect delivers a frame
+in ~33 ms whatever the cell PC does): while a frame renders the clock is ``paused`` at the
+capture's time, so a loaded host cannot turn a 20 ms render into a missed 5 s camera deadline at
+accelerated sim time (seen under load at rate 5–10: capture faults). The camera's own latency
+is the backend's ``latency``, slept on sim time before the render.
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ import asyncio
 import contextlib
 import math
 import time
+from collections.abc import Iterator
 
 
 class LeashedClock:
@@ -45,6 +52,8 @@ class LeashedClock:
         self._last_look = self._t0_wall
         self._last = start
         self._moved = asyncio.Event()  # set (and replaced) by every hold: held sleepers wake
+        self._pauses = 0  # renders in flight (paused): time stands at _pause_at meanwhile
+        self._pause_at = math.inf
 
     GAP = 0.05  # s: the most one gap between two looks at the clock counts as silence
 
@@ -55,6 +64,8 @@ class LeashedClock:
         t = self._t0_sim + (wall - self._t0_wall) * self.rate - self._slip
         # a bridge silent for `release` s of running is gone: the limit starts moving again
         limit = self._limit + max(0.0, self._silent - self.release) * self.rate
+        if self._pauses:
+            limit = min(limit, self._pause_at)
         if t > limit:
             self._slip += t - limit
             t = limit
@@ -73,6 +84,23 @@ class LeashedClock:
     def _wake(self) -> None:
         moved, self._moved = self._moved, asyncio.Event()
         moved.set()
+
+    @contextlib.contextmanager
+    def paused(self) -> Iterator[float]:
+        """Sim time stands while the block runs (the sim camera's render; see above)."""
+        t = self.now()
+        if not self._pauses:
+            self._pause_at = t
+        self._pauses += 1
+        try:
+            yield t
+        finally:
+            self.now()  # the pause counts as slip, like a hold
+            self._silent = 0.0  # the bridge could not ask for a sample while time stood
+            self._pauses -= 1
+            if not self._pauses:
+                self._pause_at = math.inf
+                self._wake()
 
     def let_go(self) -> None:
         """No reader any more (the bridge stopped): sim time runs free."""

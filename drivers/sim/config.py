@@ -54,18 +54,31 @@ class LettuceRanges:
     width_ratio: tuple[float, float] = (0.45, 0.75)
     # maximum height above the table, mm (at the root side)
     height: tuple[float, float] = (70.0, 150.0)
-    # how much narrower the root end is than the leaf end (0 = symmetric footprint)
-    root_narrowing: tuple[float, float] = (0.25, 0.45)
-    # how much taller the root end is than the leaf end (0 = symmetric profile)
-    root_rise: tuple[float, float] = (0.25, 0.5)
-    # bulk density of a head with its air pockets, kg/m³ → mass from the volume (~0.1–0.8 kg)
-    density: tuple[float, float] = (160.0, 240.0)
+    # how much narrower the root end is than the leaf end (0 = symmetric footprint); from 0.1
+    # some heads' ends look alike from above (loose outer leaves at the root)
+    root_narrowing: tuple[float, float] = (0.1, 0.45)
+    # how much taller the root end is than the leaf end (0 = symmetric profile); down to 0 for
+    # some heads (lumpy tops, loose leaves standing up at the leaf end): the ends are ambiguous
+    root_rise: tuple[float, float] = (0.0, 0.5)
+    # head mass, kg (market lettuce heads 0.3–0.7 kg: USDA FoodData Central, romaine "1 head"
+    # 626 g, iceberg "1 medium head" 539 g, butterhead "1 head" 163 g; the paper's batch looks
+    # like mid-size iceberg/romaine). Drawn, not integrated from the volume: the sim's volumes
+    # span 13× while real masses span ~2×
+    mass: tuple[float, float] = (0.3, 0.7)
+    # share of a head's place in the mass range set by its visible size (volume rank); the rest
+    # is density nobody sees (air pockets, water content). Swept: bench/bench_testbed.py
+    mass_visible: float = 0.6
     # compliance: raw counts per mm of finger penetration at the root end (stiff core)
     root_stiffness: tuple[float, float] = (2.4, 3.6)
     # … and at the leaf end (spread leaves give way); always well below the root
     leaf_stiffness: tuple[float, float] = (0.7, 1.2)
-    # per-sensor raw count above which the leaves bruise (a damage limit per head)
+    # share of a head's stiffness set by its density (denser heads are firmer); the rest is
+    # unseen (turgor, variety)
+    stiffness_from_density: float = 0.5
+    # per-sensor raw count above which the leaves bruise at once (a damage limit per head)
     damage_limit: tuple[float, float] = (70.0, 95.0)
+    # per-head factor on the pad↔leaf friction (wet or dry, waxy or not): unseen
+    friction_scale: tuple[float, float] = (0.8, 1.2)
     # amplitude of the random lumps on the outline and surface, share of the size
     lumpiness: float = 0.05
 
@@ -76,11 +89,14 @@ class LettuceRanges:
         self.height = _range(s, "height", self.height, 10.0, 500.0)
         self.root_narrowing = _range(s, "root_narrowing", self.root_narrowing, 0.0, 0.8)
         self.root_rise = _range(s, "root_rise", self.root_rise, 0.0, 0.9)
-        self.density = _range(s, "density", self.density, 10.0, 2000.0)
+        self.mass = _range(s, "mass", self.mass, 0.01, 20.0)
+        _num(s, "mass_visible", self.mass_visible, 0.0, 1.0)
         self.root_stiffness = _range(s, "root_stiffness", self.root_stiffness, 0.01, 100.0)
         self.leaf_stiffness = _range(s, "leaf_stiffness", self.leaf_stiffness, 0.01, 100.0)
+        _num(s, "stiffness_from_density", self.stiffness_from_density, 0.0, 1.0)
         self.damage_limit = _range(s, "damage_limit", self.damage_limit, 1.0,
                                    TACTILE_SATURATION)
+        self.friction_scale = _range(s, "friction_scale", self.friction_scale, 0.05, 5.0)
         _num(s, "lumpiness", self.lumpiness, 0.0, 0.3)
 
 
@@ -95,13 +111,13 @@ class TactileConfig:
     # a sensor reports contact above this many counts over its offset
     contact_threshold: float = 4.0
     # normal force per raw count on one sensor, N (couples pressure to grip force)
-    newton_per_count: float = 0.08
+    newton_per_count: float = 0.1
     # a finger stops advancing when its summed force reaches this, N (motor effort balance)
     stall_force: float = 40.0
     # friction coefficient finger pad ↔ lettuce at the root end and the leaf end (leaves tear
     # and slide: much less grip there)
     friction_root: float = 0.9
-    friction_leaf: float = 0.25
+    friction_leaf: float = 0.18
     # the lift holds when the friction capacity exceeds weight × this (dynamic load of lifting)
     hold_margin: float = 1.1
     # lever (mm) over which an off-centre grasp's gravity torque doubles the needed grip; the
@@ -117,6 +133,23 @@ class TactileConfig:
     max_slide: float = 25.0
     # seconds between hand samples (ReFlex firmware: 25 ms); lower only to run sim faster
     period: float = 0.025
+    # bruising from pressure held over time: a sensor above this share of the head's damage
+    # limit adds (pressure − share·limit)·dt to the head's dose; no public figure for leaves
+    # (swept: bench/bench_testbed.py). 1 = only the instant limit bruises
+    bruise_share: float = 0.85
+    # … and the head bruises once that dose passes this many count·s (30 ≈ one sensor held
+    # 4 counts over the share through the supervisor's ~7 s lift, carry and place)
+    bruise_dose: float = 30.0
+    # leaves relax under a held squeeze: the grip's friction capacity falls by this share
+    # (approached with relax_time) while a head is carried, so a marginal grip slips in the
+    # carry, not only at lift-off (stress relaxation of plant tissue: tens of % in seconds;
+    # swept)
+    relax_share: float = 0.2
+    relax_time: float = 1.5
+    # how far a fingertip may press below the table surface before the arm's protective stop,
+    # mm: the ReFlex fingers have a compliant flexure between proximal and distal links and
+    # silicone pads, so a fingertip grazing the table gives instead of stopping the arm
+    tip_give: float = 8.0
 
     def __post_init__(self) -> None:
         s = "tactile"
@@ -128,6 +161,11 @@ class TactileConfig:
             _num(s, name, getattr(self, name), 0.0, None, strict_lo=True)
         if self.period > 1.0:
             raise ConfigError("sim.tactile.period must be <= 1 s", field="sim.tactile.period")
+        _num(s, "bruise_share", self.bruise_share, 0.0, 1.0, strict_lo=True)
+        _num(s, "relax_share", self.relax_share, 0.0, 0.9)
+        for name in ("bruise_dose", "relax_time"):
+            _num(s, name, getattr(self, name), 0.0, None, strict_lo=True)
+        _num(s, "tip_give", self.tip_give, 0.0, 50.0)
 
 
 @dataclass

@@ -51,6 +51,7 @@ class Lettuce:
     volume: float  # m³
     mass: float  # kg
     com_u: float  # mm, centre of mass along u (toward the root: > 0)
+    friction_scale: float = 1.0  # factor on the pad↔leaf friction of this head (unseen)
 
     # ------------------------------------------------------------------ construction
 
@@ -73,10 +74,18 @@ class Lettuce:
         amp = tuple(float(x) for x in rng.uniform(0.2, 1.0, len(_LUMP_ORDERS))
                     * ranges.lumpiness / len(_LUMP_ORDERS) * 1.5)
         phase = tuple(float(x) for x in rng.uniform(0, 2 * np.pi, len(_LUMP_ORDERS)))
-        k_root = u(ranges.root_stiffness)
-        k_leaf = min(u(ranges.leaf_stiffness), 0.8 * k_root)
+        # Unseen density share (air pockets, water): sets the part of the mass the size does not
+        # and, with stiffness_from_density, part of how firm the head is.
+        dens = float(rng.uniform())
+        sfd = ranges.stiffness_from_density
+
+        def firm(r: tuple[float, float]) -> float:
+            return r[0] + (r[1] - r[0]) * (sfd * dens + (1 - sfd) * float(rng.uniform()))
+
+        k_root = firm(ranges.root_stiffness)
+        k_leaf = min(firm(ranges.leaf_stiffness), 0.8 * k_root)
         damage = u(ranges.damage_limit)
-        density = u(ranges.density)
+        fric = u(ranges.friction_scale)
         # Normalise B and C so the widest footprint is `width` and the top is `height`.
         s = np.linspace(-1, 1, 401)
         bw = np.max((1 - n * s) * np.sqrt(1 - s**2))
@@ -85,10 +94,20 @@ class Lettuce:
         b = width / 2 / bw
         c = height / ch
         proto = cls(index, length, width, height, a, b, c, n, r, amp, phase, k_root, k_leaf,
-                    damage, density, 0.0, 0.0, 0.0)
+                    damage, 0.0, 0.0, 0.0, 0.0, fric)
         vol, com = proto._integrate()
+        # Mass: its place in the configured range follows the visible size (volume on a log
+        # scale between the smallest and the largest head the ranges allow) by mass_visible, and
+        # the unseen density by the rest.
+        v_lo = _half_ellipsoid(ranges.length[0], ranges.length[0] * ranges.width_ratio[0],
+                               ranges.height[0])
+        v_hi = _half_ellipsoid(ranges.length[1], ranges.length[1] * ranges.width_ratio[1],
+                               ranges.height[1])
+        size = float(np.clip(np.log(vol / v_lo) / np.log(v_hi / v_lo), 0.0, 1.0))
+        mv = ranges.mass_visible
+        mass = ranges.mass[0] + (ranges.mass[1] - ranges.mass[0]) * (mv * size + (1 - mv) * dens)
         return cls(index, length, width, height, a, b, c, n, r, amp, phase, k_root, k_leaf,
-                   damage, density, vol, density * vol, com)
+                   damage, mass / max(vol, 1e-12), vol, mass, com, fric)
 
     def _integrate(self) -> tuple[float, float]:
         u = np.linspace(-self.a * 1.2, self.a * 1.2, 161)
@@ -202,6 +221,11 @@ class LettucePose:
     def point_to_base(self, u: float, v: float = 0.0) -> Array:
         c, s = np.cos(self.yaw), np.sin(self.yaw)
         return np.array([self.x + c * u - s * v, self.y + s * u + c * v, self.z])
+
+
+def _half_ellipsoid(length: float, width: float, height: float) -> float:
+    """Volume (m³) of a half ellipsoid with these extents (mm): the scale of a head's volume."""
+    return float(2.0 / 3.0 * np.pi * (length / 2) * (width / 2) * height * 1e-9)
 
 
 def make_batch(n: int, seed: int, ranges: LettuceRanges) -> list[Lettuce]:

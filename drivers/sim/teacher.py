@@ -12,8 +12,8 @@ The intended policy (all from ground truth the teacher sees):
   function of the state's cos θ, sin θ);
 - finger configuration f: pre-curled so the open fingertips land just outside the flanks;
 - preshape: wider/longer heads get fingers 1 and 2 spread more (resists tipping);
-- significant-pressure target: grows with weight and with stiffness at the grasp, kept well
-  below the head's damage limit.
+- significant-pressure target: grows with weight and with stiffness at the grasp, and for a
+  slippery head (its friction, felt by the teacher), kept below the head's bruise limit.
 """
 
 from __future__ import annotations
@@ -37,7 +37,8 @@ INCONSISTENT = LABELS[1:]
 PALM_OVER_TOP = -5.0  # mm: the palm settles this far over the head's top (−: into the leaves)
 SPT_BASE = 16.0  # raw counts: the lightest squeeze the teacher uses
 SPT_PER_KG = 95.0  # raw counts per kg at root-side stiffness 3 counts/mm
-SPT_MAX_SHARE = 0.7  # never squeeze past this share of the head's bruise limit
+SPT_MAX_SHARE = 0.8  # never squeeze past this share of the head's bruise limit (held
+# pressure bruises above 0.85 of it: drivers/sim/config.py bruise_share)
 
 
 @dataclass
@@ -133,7 +134,8 @@ class SimTeacher:
         pz = max(pz_want, 15.0 + g.finger_length * np.cos(g.splay - f))
         pre = float(np.clip(0.1 + 0.5 * (lt.length - 170.0) / 150.0, 0.0, 0.7))
         k = float(lt.stiffness_at(np.array([ug]))[0])
-        spt = SPT_BASE + SPT_PER_KG * lt.mass * (k / 3.0) ** 0.3
+        # a slippery head needs a firmer squeeze for the same weight (the teacher feels it)
+        spt = SPT_BASE + SPT_PER_KG * lt.mass * (k / 3.0) ** 0.3 / lt.friction_scale
         spt = float(np.clip(spt, 12.0, SPT_MAX_SHARE * lt.damage_limit))
         rot = top_grasp_rotation(truth.theta + np.pi / 2 + yaw_offset)
         return TeacherPlan(np.array([gp[0], gp[1], pz]), rot, f, pre, np.full(3, spt))

@@ -72,6 +72,7 @@ from drivers.sim.arm import ArmModel, Motion
 from drivers.sim.config import WorldConfig
 from drivers.sim.hand import N_FINGERS, N_SENSORS, HandGeometry, HandJoints
 from drivers.sim.lettuce import Lettuce, LettucePose, make_batch
+from drivers.sim.physics import dose_rate, relaxed_capacity
 from drivers.sim.render import Renderer, SceneView
 from policies.camera import CameraModel
 
@@ -134,7 +135,7 @@ class Truth:
             return "success"
         if self.bruised:
             return "bruised"
-        if self.state == "on_table" and self.slipped:
+        if self.state in ("on_table", "dropped") and self.slipped:
             return "slipped"
         return self.state
 
@@ -190,6 +191,11 @@ class World:
         self.bruised = False
         self.slipped = False
         self.peak_pressure = 0.0
+        self.dose = 0.0  # count·s of bruising pressure so far this scene (physics.dose_rate)
+        self._dose_t: float | None = None
+        self._lifted_at: float | None = None
+        # (δ mm, closing axis in the tool frame) of the slide a head had when lifted
+        self._held_slide: tuple[float, Array] | None = None
         self.events: list[tuple[float, str, str]] = []
         self.last_grip: GripEval | None = None
         self._contact_cache: tuple[Any, Any] | None = None
@@ -251,6 +257,8 @@ class World:
         self.state = "on_table"
         self.bruised = self.slipped = False
         self.peak_pressure = 0.0
+        self.dose, self._dose_t, self._lifted_at = 0.0, None, None
+        self._held_slide = None
         self.last_grip = None
         self.scene += 1
         self.events = [(t, "scene", f"lettuce {self.batch_name}[{lettuce_index}]")]
@@ -353,6 +361,7 @@ class World:
             ne = float(np.linalg.norm(e3))
             if self.state == "on_table" and smax > 0 and ne > 1e-6 and np.any(d > -smax):
                 e3 /= ne
+
                 proj = n @ e3
 
                 def net(delta: float) -> float:  # push on the body along e (increasing)
@@ -375,6 +384,12 @@ class World:
                         delta = 0.5 * (lo + hi)
                 d = d + delta * proj
                 slide = delta * e3  # the body moved by δ along e
+            elif self._held_slide is not None and (
+                    self.state == "held" or (self._down_at is not None and t < self._down_at)):
+                # the slide it had at lift-off, carried with the tool (see _judge_lift), until
+                # the released head is down (it stays between the opening fingers till then)
+                delta, axis = self._held_slide
+                d = d + delta * (n @ (rot @ axis))
             p = self._pressure_of(k, d)
             out = (p, n, u, slide)
         self._contact_cache = (key, out)
@@ -384,12 +399,45 @@ class World:
         mx = float(p.max()) if p.size else 0.0
         if mx > self.peak_pressure:
             self.peak_pressure = mx
-        if (self.lettuce is not None and not self.bruised
-                and mx > self.lettuce.damage_limit):
+        lt, tc = self.lettuce, self.cfg.tactile
+        if lt is not None and self._dose_t is not None and t > self._dose_t:
+            # pressure held over time bruises too (physics.dose_rate), rectangle rule between
+            # looks at the world (every 25 ms tactile sample while the hand node runs)
+            self.dose += dose_rate(p, lt.damage_limit, tc.bruise_share) * (t - self._dose_t)
+        if self._dose_t is None or t > self._dose_t:
+            self._dose_t = t
+        if lt is not None and not self.bruised and mx > lt.damage_limit:
             self.bruised = True
             self.events.append((t, "bruised", f"{mx:.0f} counts > limit "
-                                              f"{self.lettuce.damage_limit:.0f}"))
+                                              f"{lt.damage_limit:.0f}"))
+        elif lt is not None and not self.bruised and self.dose > tc.bruise_dose:
+            self.bruised = True
+            self.events.append((t, "bruised", f"dose {self.dose:.1f} count·s > "
+                                              f"{tc.bruise_dose:g} (held over "
+                                              f"{tc.bruise_share:.0%} of {lt.damage_limit:.0f})"))
+        self._carry_slip(t)
         return p
+
+    def _carry_slip(self, t: float) -> None:
+        """A carried head slips out once the relaxed grip no longer carries its weight
+        (physics.relaxed_capacity): it falls where it is."""
+        g, tc = self.last_grip, self.cfg.tactile
+        if self.state != "held" or g is None or self._lifted_at is None:
+            return
+        cap = relaxed_capacity(g.capacity, t - self._lifted_at, tc.relax_share, tc.relax_time)
+        if cap >= g.required / tc.hold_margin:
+            return
+        lp = self.lettuce_pose(t)
+        assert lp is not None
+        # it slides out of the closed fingers and is down at once (RELEASE_FALL is for a hand
+        # that opens around it: a head left in the air under moving fingers read 110 counts)
+        self._pose = LettucePose(lp.x, lp.y, lp.yaw, lp.z)
+        self._down_at = t
+        self._attach = None
+        self.state = "dropped"
+        self.slipped = True
+        self.events.append((t, "slipped", f"in the carry: relaxed capacity {cap:.1f} N < "
+                                          f"{g.required / tc.hold_margin:.1f} N"))
 
     def grip(self, t: float | None = None) -> GripEval:
         """Would the head come up with the gripper if it were lifted now?"""
@@ -406,7 +454,8 @@ class World:
         sq = force * np.abs(n @ d2)
         thumb, fingers = float(sq[2].sum()), float(sq[:2].sum())
         share = lt.root_share(u)
-        mu_s = tc.friction_leaf + (tc.friction_root - tc.friction_leaf) * share
+        mu_s = (tc.friction_leaf + (tc.friction_root - tc.friction_leaf) * share) \
+            * lt.friction_scale
         # Friction cone: a contact whose outward normal rises α above the horizontal can lift
         # at most N·(μ·cos α − sin α) — fingers pressing on the top slopes (α > atan μ) only
         # push down, those under the bulge (α < 0) cradle. Each side lifts with its own
@@ -459,8 +508,11 @@ class World:
         flex, pre = self._finger_state(t)
         geo = self.geometry
 
+        give = self.cfg.tactile.tip_give
+
         def lowest(pos: Array, rot: Array) -> float:
-            return float(min(pos[2], geo.tips(pos, rot, flex, pre)[:, 2].min()))
+            # compliant fingertips give tip_give mm against the table before the arm stops
+            return float(min(pos[2], geo.tips(pos, rot, flex, pre)[:, 2].min() + give))
 
         force_stop = ""
         if self.faults.stop_next_move:
@@ -482,9 +534,21 @@ class World:
         self._pose = lp
         if g.holds:
             pos, rot = self.arm.pose_at(t)
-            centre = np.array([lp.x, lp.y, lp.z])
-            self._attach = (rot.T @ (centre - pos), lp.yaw - self._tool_yaw(rot))
+            # Attached where it lay, its slide carried along as the same linear depth offset
+            # _contact applied on the table: moving the body rigidly by the slide instead
+            # changed the contact depths the linearised slide had (a 14 mm slide read 57
+            # counts before lift-off and 93 after, in the supervisor: a bruise made by the
+            # arithmetic, not by the grip).
+            centre = np.array([lp0.x, lp0.y, lp0.z])
+            self._attach = (rot.T @ (centre - pos), lp0.yaw - self._tool_yaw(rot))
+            e3 = rot[:, 0].copy()
+            e3[2] = 0.0
+            ne = float(np.linalg.norm(e3))
+            if ne > 1e-6:
+                e3 /= ne
+                self._held_slide = (float(slide @ e3), rot.T @ e3)
             self.state = "held"
+            self._lifted_at = t
             self.events.append((t, "lifted", f"capacity {g.capacity:.1f} N >= "
                                              f"{g.required:.1f} N"))
         else:

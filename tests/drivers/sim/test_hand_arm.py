@@ -16,7 +16,7 @@ from drivers.sim.world import World
 POSE = LettucePose(550.0, -50.0, 0.0)  # root end toward +x
 
 
-def world(seed: int = 3, index: int = 2) -> World:
+def world(seed: int = 3, index: int = 5) -> World:
     w = World(WorldConfig(seed=seed), FakeClock())
     w.new_scene(lettuce_index=index, t=0.0, pose=POSE)
     return w
@@ -77,7 +77,7 @@ def test_root_end_reads_higher_than_leaf_end_for_the_same_closure() -> None:
 
 def test_saturates_at_127_and_finger_stalls() -> None:
     w = world()
-    t = grasp_at(w, 0.12)
+    t = grasp_at(w, 0.3)  # toward the stiff root
     s = close_samples(w, t, 1.5, 200)
     p = np.stack([x.pressure for x in s])
     assert p.max() == 127.0 and (p == 127).sum() > 3
@@ -140,7 +140,9 @@ def test_table_collision_stops_where_the_fingertips_touch() -> None:
     assert m.fault.startswith("collision") and not m.refused
     stop_p, stop_r = w.arm.pose_at(m.arrival + 1.0)
     tips = w.geometry.tips(stop_p, stop_r, np.zeros(3), 0.0)
-    assert tips[:, 2].min() == pytest.approx(0.0, abs=1.0)  # stopped at the table
+    give = w.cfg.tactile.tip_give  # compliant fingertips give this far against the table
+    assert give > 0
+    assert tips[:, 2].min() == pytest.approx(-give, abs=1.0)  # stopped at the table
     assert stop_p[2] > 20.0
     assert w.arm_state(m.arrival - 0.01).fault == ""  # not before it happens
     assert w.arm_state(m.arrival).fault.startswith("protective_stop")

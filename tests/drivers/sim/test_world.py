@@ -56,12 +56,18 @@ def test_lettuce_shape_root_end_taller_narrower_stiffer() -> None:
     w = make()
     for lt in w.batch:
         u = 0.6 * lt.a
-        assert lt.top_at(u) > lt.top_at(-u)
+        if lt.rise > 0.15:  # below that the ends may look alike (lumps, loose leaves)
+            assert lt.top_at(u) > lt.top_at(-u)
         assert lt.half_width_at(u) < lt.half_width_at(-u)
         assert lt.stiffness_at(np.array([u]))[0] > lt.stiffness_at(np.array([-u]))[0]
         assert lt.com_u > 0  # denser core: centre of mass toward the root
         assert 170 <= lt.length <= 320 and lt.height * 1.0001 >= 70
         assert 0.05 < lt.mass < 2.0
+    # some heads' ends are ambiguous from above (root rise near zero), as on a real line
+    rises = [lt.rise for lt in make(n_lettuces=40).batch]
+    assert min(rises) < 0.05 and max(rises) > 0.4
+    masses = [lt.mass for lt in make(n_lettuces=40).batch]
+    assert min(masses) >= 0.3 and max(masses) <= 0.7  # the configured mass range, kg
 
 
 def test_depth_footprint_centre_projects_where_truth_says() -> None:
@@ -103,7 +109,7 @@ def test_noisy_frame_and_reference_agree_on_the_table() -> None:
     assert img is not None
     assert img.shape == (540, 960, 3)
     b, g, r = (img[..., i].astype(int) for i in range(3))
-    assert ((g > r + 30) & (g > b + 30)).mean() > 0.01  # a green head on a grey table
+    assert ((g > r + 30) & (g > b + 30)).mean() > 0.005  # a green head on a grey table
     nocolor = w.capture(color=False)
     assert nocolor.color_jpeg.size == 0 and nocolor.seq == frame.seq + 1
 

@@ -1,0 +1,235 @@
+"""The study's report: ``report.md`` and PNG plots from ``results.json``'s numbers only (a
+test recomputes figures of the report from the raw trials to prove it)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from cellctl.core.errors import ConfigError
+from cellctl.experiment.trials import CAUSES
+
+GROUPS = ("position", "orientation", "gripper", "pressure")
+LEARNED = "learned (residual filter)"
+INSTALL = "pip install 'cellctl[experiment]'  (or: .venv/bin/pip install matplotlib)"
+
+
+def _pyplot() -> Any:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as err:
+        raise ConfigError(f"the study's plots need matplotlib: {INSTALL}",
+                          field="matplotlib") from err
+    return plt
+
+
+def _pct(x: float | None) -> str:
+    return "—" if x is None else f"{100 * x:.0f} %"
+
+
+def _r2(v: dict[str, Any] | None) -> str:
+    if not v or v.get("r2_mean") is None:
+        return "—"
+    return f"{v['r2_mean']:.3f} ± {v['r2_std']:.3f}"
+
+
+def fig7_lines(res: dict[str, Any]) -> list[str]:
+    lines = ["| policy | success | bruised | " + " | ".join(c for c in CAUSES[1:]) + " |",
+             "| --- | --- | --- | " + " | ".join("---" for _ in CAUSES[1:]) + " |"]
+    for name, t in res["fig7"].items():
+        lines.append(f"| {name} | {t['successes']}/{t['n']} ({_pct(t['success_rate'])}) | "
+                     f"{t['bruised']} | " + " | ".join(str(t["causes"][c]) for c in CAUSES[1:])
+                     + " |")
+    return lines
+
+
+def table_i_lines(res: dict[str, Any]) -> list[str]:
+    tab = res["table_i"]
+    lines = ["| trained on | " + " | ".join(GROUPS) + " | Table I row (pos+orient+spt) | "
+             "orientation error median | position error median |",
+             "| --- | " + " | ".join("---" for _ in GROUPS) + " | --- | --- | --- |"]
+    names = {"residual": "consistent only (our residual filter)",
+             "eq3": "consistent only (eq. 3 as published)",
+             "none": "including inconsistent (no filter)"}
+    for key, label in names.items():
+        if key not in tab:
+            continue
+        t = tab[key]
+        lines.append(f"| {label} | " + " | ".join(_r2(t["groups"].get(g)) for g in GROUPS)
+                     + f" | {_r2(t['overall'])} | {t['orientation_error_deg']['median']:.1f}° "
+                     f"| {t['position_error_mm']['median']:.1f} mm |")
+    return lines
+
+
+def filter_lines(res: dict[str, Any]) -> list[str]:
+    lines = ["| filter | planted | rejected | caught | precision | recall |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for key in ("residual", "eq3"):
+        f = res["filters"].get(key, {})
+        if "precision" in f:
+            lines.append(f"| {key} | {f['planted']} | {f['rejected']} | {f['caught']} | "
+                         f"{f['precision']:.2f} | {f['recall']:.2f} |")
+    return lines
+
+
+def sweep_lines(rows: list[dict[str, Any]], kind: str) -> list[str]:
+    head = "share inconsistent" if kind == "contamination" else "demonstrations"
+    lines = [f"| {head} | filter | R² position | R² orientation | R² pressure | precision | "
+             "recall | success (supervisor) |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        x = f"{r['share']:.0%} ({r['planted']})" if kind == "contamination" else str(r["n_demos"])
+        succ = (f"{r['successes']}/{r['n_trials']} ({_pct(r['success_rate'])})"
+                if "success_rate" in r else "—")
+        p = f"{r['precision']:.2f}" if "precision" in r else "—"
+        rc = f"{r['recall']:.2f}" if "recall" in r else "—"
+
+        def g(name: str, row: dict[str, Any] = r) -> str:
+            v = row["r2"].get(name)
+            return "—" if v is None else f"{v:.3f}"
+        lines.append(f"| {x} | {r['filter']} | {g('position')} | {g('orientation')} | "
+                     f"{g('pressure')} | {p} | {rc} | {succ} |")
+    return lines
+
+
+def plots(res: dict[str, Any], out: Path) -> list[str]:
+    plt = _pyplot()
+    files: list[str] = []
+    fig7 = res["fig7"]
+    names = [n for n in fig7 if fig7[n]["n"]]
+    if names:
+        heads = sorted({int(h) for n in names for h in fig7[n]["per_head"]})
+        fig, ax = plt.subplots(figsize=(10, 4))
+        w = 0.8 / len(names)
+        for i, n in enumerate(names):
+            ph = fig7[n]["per_head"]
+            ys = [100 * ph[str(h)]["successes"] / ph[str(h)]["n"] if str(h) in ph else 0.0
+                  for h in heads]
+            ax.bar([h + (i - (len(names) - 1) / 2) * w for h in heads], ys, w, label=n)
+        ax.set_xticks(heads)
+        ax.set_xticklabels([str(h + 1) for h in heads])
+        ax.set_xlabel("unseen lettuce")
+        ax.set_ylabel("success (%)")
+        ax.set_ylim(0, 105)
+        ax.set_title("Fig. 7: success per unseen lettuce through the supervisor")
+        ax.legend(fontsize=7, loc="lower left")
+        fig.tight_layout()
+        fig.savefig(out / "fig7_per_lettuce.png", dpi=110)
+        plt.close(fig)
+        files.append("fig7_per_lettuce.png")
+    for kind, xkey, xlabel in (("contamination", "share", "share of inconsistent demonstrations"),
+                               ("demos", "n_demos", "number of demonstrations")):
+        rows = res["sweeps"].get(kind, [])
+        if not rows:
+            continue
+        has_success = any("success_rate" in r for r in rows)
+        fig, axes = plt.subplots(1, 3 if has_success else 2, figsize=(13 if has_success else 9,
+                                                                     3.6))
+        for method in sorted({r["filter"] for r in rows}):
+            rr = sorted((r for r in rows if r["filter"] == method), key=lambda r: r[xkey])
+            xs = [r[xkey] for r in rr]
+            axes[0].plot(xs, [r["r2"].get("pressure") for r in rr], "o-",
+                         label=f"{method}: pressure")
+            axes[0].plot(xs, [r["r2"].get("orientation") for r in rr], "s--",
+                         label=f"{method}: orientation")
+            if method != "none":
+                axes[1].plot(xs, [r.get("precision") for r in rr], "o-",
+                             label=f"{method}: precision")
+                axes[1].plot(xs, [r.get("recall") for r in rr], "s--", label=f"{method}: recall")
+            if has_success:
+                axes[2].plot(xs, [100 * r.get("success_rate", 0.0) for r in rr], "o-",
+                             label=method)
+        axes[0].set_ylabel("R² vs the teacher's intent")
+        axes[1].set_ylabel("filter precision / recall")
+        if has_success:
+            axes[2].set_ylabel("success through the supervisor (%)")
+        for ax in axes:
+            ax.set_xlabel(xlabel)
+            ax.legend(fontsize=7)
+        fig.tight_layout()
+        name = f"sweep_{kind}.png"
+        fig.savefig(out / name, dpi=110)
+        plt.close(fig)
+        files.append(name)
+    return files
+
+
+def verdict_lines(res: dict[str, Any]) -> list[str]:
+    fig7 = res["fig7"]
+    if LEARNED not in fig7:
+        return []
+    learned = fig7[LEARNED]
+    base = {n: t for n, t in fig7.items() if n.startswith("baseline")}
+    best_name = max(base, key=lambda n: base[n]["success_rate"]) if base else None
+    lines = [f"- Learned policy (residual filter) through the full supervisor: "
+             f"{learned['successes']}/{learned['n']} ({_pct(learned['success_rate'])}), "
+             f"{learned['bruised']} bruised (target ≥ 90 %, 0 bruised)."]
+    if best_name is not None:
+        gap = 100 * (learned["success_rate"] - base[best_name]["success_rate"])
+        lines.append(f"- Best no-learning baseline: {best_name}, "
+                     f"{_pct(base[best_name]['success_rate'])}; the learned policy is "
+                     f"{gap:+.0f} points from it (target ≥ +15)."
+                     + ("" if gap >= 15 else " **Learning does not beat the baselines by the "
+                        "target margin on this test bed.**"))
+    tab = res["table_i"]
+    if "residual" in tab and "none" in tab:
+        ahead = [g for g in GROUPS if (tab["residual"]["groups"][g]["r2_mean"] or -9)
+                 > (tab["none"]["groups"][g]["r2_mean"] or -9)]
+        lines.append(f"- Filtered ahead of including-inconsistent against the teacher's intent "
+                     f"on {len(ahead)} of {len(GROUPS)} groups ({', '.join(ahead) or 'none'}).")
+    return lines
+
+
+def write_report(res: dict[str, Any], out: Path) -> Path:
+    files = plots(res, out)
+    cfg = res["config"]
+    t = res["teaching"]
+    md = [
+        "# The paper's study on the simulated cell",
+        "",
+        f"Run {res['started']} on {res['host']} in {res['seconds']:.0f} s. Exact config: "
+        "`config.json`; every number below is in `results.json` (trials one row per cycle).",
+        "",
+        "## Verdict", "", *verdict_lines(res), "",
+        "## Teaching (§VI)", "",
+        f"{t['n']} demonstrations, {t['inconsistent']} of them inconsistent "
+        f"(asked: {cfg['inconsistent']:.1%}), on the 20-head teaching batch at random poses, "
+        f"seed {cfg['seed']}; path: {t['path']}. Training: Algorithm 1 with the paper's "
+        "augmentation, three ways (our residual filter, eq. 3 as published, no filter).",
+        "",
+        "## Table I — R² ± std per group against the teacher's intent", "",
+        f"On {res['table_i']['n_scenes']} fresh scenes of the unseen test batch; the reference is "
+        "the teacher's noise-free intended grasp (never a jittered or inconsistent one).", "",
+        *table_i_lines(res), "",
+        "Consistency filter against the planted labels:", "", *filter_lines(res), "",
+        "## Fig. 7 — unseen lettuces × poses through the full supervisor", "",
+        f"{cfg['test_heads']} unseen heads × {cfg['poses']} random poses (the same for every "
+        "row), capture → predict → approach → close until threshold → lift → place → verify "
+        f"on the embedded cell at {cfg['rate']:g}× sim time. Baselines: constant threshold = "
+        "the learned pose with one threshold "
+        f"({res['baselines']['constant_spt']:.1f} counts, the consistent demonstrations' "
+        "median) for every head; centroid rule = no learning at all (cellctl/experiment/"
+        "baselines.py); teacher's intent = the grasp the teacher means, from the world's truth.",
+        "", *fig7_lines(res), "",
+        "Causes (paper §VI): wrong_end = grasp on the leaf side; orientation = closing axis "
+        "> 30° off across; position = off the spine by more than the half-width; slip = too "
+        "light a grip (at lift-off or in the carry); missed = never lifted; fault = a device or "
+        "state timeout; dropped = let go away from the place point.", "",
+        "![Fig. 7](fig7_per_lettuce.png)" if "fig7_per_lettuce.png" in files else "", "",
+        "## Sweeps", "",
+        "### Share of inconsistent demonstrations", "",
+        *sweep_lines(res["sweeps"].get("contamination", []), "contamination"), "",
+        "![contamination](sweep_contamination.png)" if "sweep_contamination.png" in files
+        else "", "",
+        "### Number of demonstrations", "",
+        *sweep_lines(res["sweeps"].get("demos", []), "demos"), "",
+        "![demos](sweep_demos.png)" if "sweep_demos.png" in files else "", "",
+    ]
+    path = out / "report.md"
+    path.write_text("\n".join(md) + "\n")
+    return path
+
+
+__all__ = ["INSTALL", "write_report"]
