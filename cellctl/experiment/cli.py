@@ -29,6 +29,9 @@ def register(app: Any) -> None:
         seed: int = typer.Option(0, "--seed", help="world, teacher and schedule seed"),
         rate: float = typer.Option(5.0, "--rate", help="sim time / wall time of the cell"),
         no_sweeps: bool = typer.Option(False, "--no-sweeps", help="skip the sweeps"),
+        fig7: str | None = typer.Option(None, "--fig7", help="comma-separated Fig. 7 rows "
+                                        "(residual, eq3, none, constant, centroid, teacher; "
+                                        "default all)"),
     ) -> None:
         """Re-run the paper's study (§VI: teaching, Table I, Fig. 7) with sweeps and the
         no-learning baselines; writes DIR/report.md."""
@@ -43,6 +46,8 @@ def register(app: Any) -> None:
                         ("test_heads", heads)):
             if v is not None:
                 kw[name] = v
+        if fig7:
+            kw["fig7_policies"] = tuple(x.strip() for x in fig7.split(",") if x.strip())
         if no_sweeps:
             kw.update(sweep_contamination=(), sweep_demos=())
         cfg = StudyConfig.quick(**kw) if quick else StudyConfig(**kw)

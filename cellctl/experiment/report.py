@@ -37,7 +37,7 @@ def _r2(v: dict[str, Any] | None) -> str:
 
 
 def fig7_lines(res: dict[str, Any]) -> list[str]:
-    lines = ["| policy | success | bruised | " + " | ".join(c for c in CAUSES[1:]) + " |",
+    lines = ["| policy | success | bruised (any) | " + " | ".join(c for c in CAUSES[1:]) + " |",
              "| --- | --- | --- | " + " | ".join("---" for _ in CAUSES[1:]) + " |"]
     for name, t in res["fig7"].items():
         lines.append(f"| {name} | {t['successes']}/{t['n']} ({_pct(t['success_rate'])}) | "

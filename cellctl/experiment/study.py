@@ -56,6 +56,10 @@ Array = NDArray[np.float64]
 Echo = Callable[[str], None]
 #: the three ways Algorithm 1 is trained: our residual filter, eq. 3 as published, none
 FILTERS = ("residual", "eq3", "none")
+#: the Fig. 7 rows: key → the name the report gives it
+FIG7 = {"residual": "learned (residual filter)", "eq3": "learned (eq. 3)",
+        "none": "learned (no filter)", "constant": "baseline: constant threshold",
+        "centroid": "baseline: centroid rule", "teacher": "reference: teacher's intent"}
 
 
 @dataclass
@@ -81,6 +85,9 @@ class StudyConfig:
     sweep_poses: int = 1
     # the filters trained at every sweep point
     sweep_filters: tuple[str, ...] = FILTERS
+    # which policies run the Fig. 7 protocol (keys of FIG7): all by default
+    fig7_policies: tuple[str, ...] = ("residual", "eq3", "none", "constant", "centroid",
+                                      "teacher")
     # [sim] overrides of the test bed (e.g. {"lettuce": {"mass_visible": 0.3}})
     sim: dict[str, Any] = field(default_factory=dict)
 
@@ -100,6 +107,10 @@ class StudyConfig:
                               field="sweep_contamination")
         if any(n < 40 for n in self.sweep_demos):
             raise ConfigError("sweep_demos must all be >= 40", field="sweep_demos")
+        bad = [f for f in self.fig7_policies if f not in FIG7]
+        if bad:
+            raise ConfigError(f"fig7_policies must be among {tuple(FIG7)}, got {bad}",
+                              field="fig7_policies")
         bad = [f for f in self.sweep_filters if f not in FILTERS]
         if bad:
             raise ConfigError(f"sweep_filters must be among {FILTERS}, got {bad}",
@@ -179,7 +190,8 @@ def filter_scores(report: dict[str, Any], labels: list[str]) -> dict[str, Any]:
     bad = np.array([lb != "consistent" for lb in labels], bool)
     p, r = precision_recall(rejected, bad)
     return {"precision": p, "recall": r, "rejected": int(rejected.sum()),
-            "planted": int(bad.sum()), "caught": int((rejected & bad).sum())}
+            "planted": int(bad.sum()), "caught": int((rejected & bad).sum()),
+            "rejected_rows": [int(i) for i in np.nonzero(rejected)[0]]}
 
 
 def table_i(policy: Any, states: Array, intended: Array) -> dict[str, Any]:
@@ -242,14 +254,15 @@ def run_study(cfg: StudyConfig, out: Path, echo: Echo = print) -> dict[str, Any]
         res["baselines"] = {"constant_spt": spt}
         schedule = Schedule.make(cfg.test_heads, cfg.poses, World().cfg.pick_area, cfg.seed)
         res["schedule"] = [asdict(s) for s in schedule.items]
-        candidates: dict[str, Any] = {
-            "learned (residual filter)": policies["residual"],
-            "learned (eq. 3)": policies["eq3"],
-            "learned (no filter)": policies["none"],
-            "baseline: constant threshold": ConstantThreshold(policies["residual"], spt),
-            "baseline: centroid rule": CentroidRule(spt),
-            "reference: teacher's intent": lambda world: TeacherOracle(world),
+        make: dict[str, Any] = {
+            "residual": lambda: policies["residual"],
+            "eq3": lambda: policies["eq3"],
+            "none": lambda: policies["none"],
+            "constant": lambda: ConstantThreshold(policies["residual"], spt),
+            "centroid": lambda: CentroidRule(spt),
+            "teacher": lambda: (lambda world: TeacherOracle(world)),
         }
+        candidates = {FIG7[k]: make[k]() for k in FIG7 if k in cfg.fig7_policies}
         for name, pol in candidates.items():
             echo(f"Fig. 7 protocol, {name}: {len(schedule)} cycles through the supervisor …")
             rows = _trials(pol, schedule, cfg, echo, name)
