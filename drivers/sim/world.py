@@ -59,7 +59,6 @@ and tactile streams (noise is keyed by frame number and tactile tick).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -74,6 +73,7 @@ from drivers.sim.hand import N_FINGERS, N_SENSORS, HandGeometry, HandJoints
 from drivers.sim.lettuce import Lettuce, LettucePose, make_batch
 from drivers.sim.physics import dose_rate, relaxed_capacity
 from drivers.sim.render import Renderer, SceneView
+from drivers.sim.truth import Faults, GripEval, Truth
 from policies.camera import CameraModel
 
 Array = NDArray[np.float64]
@@ -83,71 +83,6 @@ G = 9.81  # m/s²
 # at once moved it under closed fingers: one sample up to 114 counts at every release
 RELEASE_FALL = 0.1
 STATES = ("none", "on_table", "held", "placed", "dropped")
-
-
-@dataclass
-class Faults:
-    """Seams for the fault-injection harness (set them, the sim backends honour them)."""
-
-    # (finger, sensor, raw value): that sensor reads this value whatever it touches
-    stuck_sensor: tuple[int, int, float] | None = None
-    # (finger, sensor): that sensor reads the saturation value
-    saturated_sensor: tuple[int, int] | None = None
-    # the camera returns no frame (SimCamera.capture raises DeviceTimeout)
-    no_frame: bool = False
-    # the next arm move ends in a protective stop at once (cleared when it fires)
-    stop_next_move: bool = False
-
-
-@dataclass
-class Truth:
-    """Ground truth of the current scene (for tests, the sim teacher and evaluation)."""
-
-    scene: int
-    batch: str
-    lettuce_index: int
-    centre: Array  # (3,) mm: footprint centre (z = the body's base height)
-    theta: float  # rad: direction of the major axis toward the root end
-    length: float  # mm
-    width: float  # mm
-    height: float  # mm
-    root_stiffness: float  # counts/mm
-    leaf_stiffness: float  # counts/mm
-    mass: float  # kg
-    weight: float  # N
-    damage_limit: float  # raw counts per sensor
-    com: Array  # (3,) mm, centre of mass on the table plane
-    state: str  # on_table | held | placed | dropped
-    bruised: bool
-    slipped: bool
-    peak_pressure: float  # highest true per-sensor pressure so far this scene, counts
-    events: list[tuple[float, str, str]] = field(default_factory=list)
-    lettuce: Lettuce | None = None  # the full shape model
-
-    @property
-    def success(self) -> bool:
-        """Placed at the place point without bruising (the cycle's goal)."""
-        return self.state == "placed" and not self.bruised
-
-    @property
-    def outcome(self) -> str:
-        if self.success:
-            return "success"
-        if self.bruised:
-            return "bruised"
-        if self.state in ("on_table", "dropped") and self.slipped:
-            return "slipped"
-        return self.state
-
-
-@dataclass
-class GripEval:
-    capacity: float  # N friction + support capacity
-    required: float  # N weight × margin × torque factor
-    squeeze: tuple[float, float]  # N: thumb side, finger side
-    mu: float
-    lever: float  # mm
-    holds: bool
 
 
 class World:
