@@ -47,6 +47,7 @@ def _register() -> None:
     from cellctl import doctor, ops_cli, teach_cli
     from cellctl import run as run_cli
     from cellctl.experiment import cli as experiment_cli
+    from cellctl.faults import cli as faults_cli
     from cellctl.security import cli as security_cli
     from cellctl.teleop import cli as teleop_cli
     from drivers import cli as drivers_cli
@@ -61,6 +62,7 @@ def _register() -> None:
     teleop_cli.register(app)
     doctor.register(app)
     experiment_cli.register(app)
+    faults_cli.register(app)
 
 
 def main(argv: list[str] | None = None) -> int:

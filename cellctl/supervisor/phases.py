@@ -18,7 +18,7 @@ import numpy as np
 from cellctl.core.errors import PolicyError, StateOutOfDistribution, WireError
 from cellctl.core.limits import JOINT_LIMIT
 from cellctl.skills.motion import release_position, up
-from drivers.messages import CloseCommand
+from drivers.messages import CloseCommand, DepthFrame
 from policies.features import FeatureError
 
 if TYPE_CHECKING:
@@ -27,13 +27,22 @@ if TYPE_CHECKING:
 Phase = Callable[["Supervisor"], Awaitable[str]]
 
 
+def fresh(sup: Supervisor, frame: DepthFrame) -> DepthFrame:
+    """The frame, refused when the camera sent the previous one again."""
+    if sup.last_frame_seq is not None and frame.seq == sup.last_frame_seq:
+        raise WireError("the camera returned the previous frame again (same seq); it "
+                        "must capture a fresh one", device="camera", seq=frame.seq)
+    sup.last_frame_seq = frame.seq
+    return frame
+
+
 async def capture(sup: Supervisor) -> str:
     """A fresh depth (+ colour) frame of the table; the reference (empty table) once."""
     if sup.needs_homing:
         # after start-up, a fault or an abort the arm may be anywhere (over the table, in
         # the camera's view); the operator has cleared the cell before starting again
         sup.emit("info", "homing")
-        await sup.call("hand", sup.hand.open())
+        await sup.open_hand()
         await sup.go_home()
         sup.needs_homing = False
     assert sup.cycle is not None
@@ -41,11 +50,7 @@ async def capture(sup: Supervisor) -> str:
         await hook(sup.cycle.number)
     if sup.reference is None:
         sup.reference = await sup.call("camera", sup.camera.reference())
-    frame = await sup.call("camera", sup.camera.capture(color=True))
-    if sup.last_frame_seq is not None and frame.seq == sup.last_frame_seq:
-        raise WireError("the camera returned the previous frame again (same seq); it "
-                        "must capture a fresh one", device="camera", seq=frame.seq)
-    sup.last_frame_seq = frame.seq
+    frame = fresh(sup, await sup.call("camera", sup.camera.capture(color=True)))
     sup.cycle.frame = frame
     if sup.recorder is not None:
         sup.recorder.frame(frame)
@@ -149,7 +154,7 @@ async def close_until_threshold(sup: Supervisor) -> str:
     # timeout (nothing felt) or stopped from outside: let go, back off, count a miss
     sup.cycle.note = f"close ended: {res.reason}"
     sup.emit("warning", "grasp_missed", reason=res.reason)
-    await sup.call("hand", sup.hand.open())
+    await sup.open_hand()
     r = np.asarray(a.rotation, dtype=float)
     await sup.move(np.asarray(a.position) - r[:, 2] * sup.settings.layout.pregrasp_height,
                    r, s.approach_speed, linear=True)
@@ -175,7 +180,7 @@ async def place(sup: Supervisor) -> str:
     above = release + up(lay.lift_height)
     await sup.move(above, r, s.carry_speed, linear=False)
     await sup.move(release, r, s.approach_speed, linear=True)
-    await sup.call("hand", sup.hand.open())
+    await sup.open_hand()  # the head falls free before the arm backs up through it
     await sup.move(above, r, s.approach_speed, linear=True)
     await sup.go_home()
     return "placed"
@@ -186,8 +191,8 @@ async def verify(sup: Supervisor) -> str:
     point, unless the layout carries it away)."""
     c = sup.cycle
     assert c is not None and sup.reference is not None
-    frame = await sup.call("camera", sup.camera.capture(color=False))
-    sup.last_frame_seq = frame.seq
+    # a repeated frame would show the lettuce where it lay before the grasp: never a verdict
+    frame = fresh(sup, await sup.call("camera", sup.camera.capture(color=False)))
     st = c.state
     where = ((float(st[0]), float(st[1])) if st is not None
              else (float(c.action.position[0]), float(c.action.position[1])))
@@ -221,7 +226,7 @@ async def stopping(sup: Supervisor) -> str:
     """The cycle is over (stop, empty, done): open the hand, go home."""
     if sup.cycle is not None and not sup.cycle.finished:
         sup.finish_cycle(sup.cycle.outcome or "stopped")
-    await sup.call("hand", sup.hand.open())
+    await sup.open_hand()
     await sup.go_home()
     return "stopped"
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import inspect
+
 import pytest
 
 from cellctl.machine import CellMachine, TransitionNotAllowed
@@ -93,12 +95,12 @@ async def test_stop_late_in_cycle_marks_it_last() -> None:
         await m.send(ev)
     assert m.state_id == "stopping"
     await m.send("stopped")
-    assert m.state_id == "idle" and not m.stop_is_requested
+    assert m.state_id == "idle" and m.stop_is_requested is False
 
 
 @pytest.mark.parametrize(("cycles_left", "failures", "target"), [
-    (None, 0, "capture"), (2, 0, "capture"), (0, 0, "stopping"), (None, 3, "fault"),
-    (None, 2, "capture"),
+    (None, 0, "capture"), (2, 0, "capture"), (1, 0, "capture"), (0, 0, "stopping"),
+    (None, 3, "fault"), (None, 2, "capture"),
 ])
 async def test_verified_guards(cycles_left: int | None, failures: int, target: str) -> None:
     m = await machine_in("verify", max_consecutive_failures=3)
@@ -106,6 +108,33 @@ async def test_verified_guards(cycles_left: int | None, failures: int, target: s
     m.consecutive_failures = failures
     await m.send("verified")
     assert m.state_id == target
+
+
+async def test_a_new_machine_waits_for_devices_and_has_no_stop_pending() -> None:
+    m = CellMachine(listeners=[Recorder()])  # type: ignore[arg-type]
+    await m.activate_initial_state()
+    assert m.all_devices_present is False and m.stop_is_requested is False
+    assert (m.cycles_left, m.consecutive_failures) == (None, 0)
+    with pytest.raises(TransitionNotAllowed):
+        await m.send("start")  # no presence seen yet
+
+
+@pytest.mark.parametrize(("failures", "target"), [(2, "capture"), (3, "fault")])
+async def test_three_failed_cycles_fault_by_default(failures: int, target: str) -> None:
+    m = CellMachine(listeners=[Recorder()])  # type: ignore[arg-type]
+    await m.activate_initial_state()
+    m.all_devices_present = True
+    for ev in PATH["verify"]:
+        await m.send(ev)
+    m.consecutive_failures = failures
+    await m.send("verified")
+    assert m.state_id == target
+
+
+async def test_one_allowed_failure_counts_from_zero() -> None:
+    m = await machine_in("verify", max_consecutive_failures=1)
+    await m.send("verified")  # no failure yet: the cycle goes on
+    assert m.state_id == "capture"
 
 
 async def test_cycle_budget_counts_down_on_capture() -> None:
@@ -123,13 +152,59 @@ async def test_uses_async_engine_and_reports_transitions() -> None:
     await m.send("start")
     await m.send("abort")
     assert rec.seen == [("start", "idle", "capture"), ("abort", "capture", "aborted")]
-    assert type(m._engine).__name__ == "AsyncEngine"
+
+
+async def test_send_is_awaited_and_a_refusal_leaves_the_state() -> None:
+    # the async engine: send returns an awaitable, and the transition happens only once it is
+    # awaited (the supervisor awaits it under its lock)
+    m = await machine_in("idle")
+    pending = m.send("start")
+    assert inspect.isawaitable(pending) and m.state_id == "idle"
+    await pending
+    assert m.state_id == "capture"
+
+
+# The resting states as the spec (docs/architecture.md, "The cycle") names them, written out
+# here rather than read off the machine: abort and fail are judged against the spec.
+SPEC_RESTING = ("idle", "fault", "aborted")
+EVERY_STATE = [s.id for s in CellMachine.states]
+
+
+def test_every_state_has_a_path_here() -> None:
+    # a state added to the machine must be added to PATH, or abort/fail from it go untested
+    assert set(PATH) == set(EVERY_STATE)
+
+
+@pytest.mark.parametrize("state", EVERY_STATE)
+async def test_abort_from_every_state(state: str) -> None:
+    m = await machine_in(state)
+    if state == "aborted":
+        with pytest.raises(TransitionNotAllowed):
+            await m.send("abort")
+        assert m.state_id == "aborted"
+    else:
+        await m.send("abort")
+        assert m.state_id == "aborted"
+        assert "abort" not in m.allowed()
+
+
+@pytest.mark.parametrize("state", EVERY_STATE)
+async def test_fail_from_every_state(state: str) -> None:
+    m = await machine_in(state)
+    if state in SPEC_RESTING:
+        with pytest.raises(TransitionNotAllowed):
+            await m.send("fail")
+        assert m.state_id == state and "fail" not in m.allowed()
+    else:
+        assert "fail" in m.allowed()
+        await m.send("fail")
+        assert m.state_id == "fault"
 
 
 def test_state_groups_are_read_off_the_machine() -> None:
     """Resting: the initial state and where abort/fail lead; active: the rest; the cycle: the
     active states that lead back to capture. Every active state has a phase and a timeout."""
-    from cellctl.machine import ACTIVE_STATES, CYCLE_STATES, RESTING_STATES
+    from cellctl.machine import ACTIVE_STATES, CYCLE_STATES, RESTING_STATES, _derive
     from cellctl.settings import SupervisorSettings
     from cellctl.supervisor.phases import PHASES
 
@@ -140,6 +215,8 @@ def test_state_groups_are_read_off_the_machine() -> None:
     assert {s.id for s in CellMachine.states} == {*RESTING_STATES, *ACTIVE_STATES}
     assert set(PHASES) == set(ACTIVE_STATES)
     assert all(SupervisorSettings().timeout(s) > 0 for s in ACTIVE_STATES)
+    # the derivation itself, run again (the groups above were computed at import)
+    assert _derive() == (RESTING_STATES, ACTIVE_STATES, CYCLE_STATES)
 
 
 @pytest.mark.parametrize(("state", "allowed"), [

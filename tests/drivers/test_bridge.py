@@ -282,7 +282,11 @@ async def test_ceiling_is_never_passed_even_when_the_model_asks_too_much() -> No
     hand = PhysHand(stiffness=(300.0, 300.0, 300.0), lag=0.3)
     result, _, _ = await run_close(hand, cmd((79.0, 79.0, 79.0), 80.0, speed=1.0,
                                              final_speed=1.0))
-    assert result.reason in ("ceiling", "threshold")
+    # the rise toward a sensor at 80 is seen long before any finger's significant pressure
+    # reaches 79: the predictive ceiling stops it (a threshold stop here would mean the
+    # lookahead never fired), and no sensor reaches the ceiling even after the stop
+    assert result.reason == "ceiling"
+    assert np.all(result.spt < 79.0)
     assert max(float(s.pressure.max()) for s in hand.history) < 80.0
 
 
@@ -585,3 +589,26 @@ async def test_a_free_finger_still_closing_doubles_the_caution(free_closing: boo
     hand = ScriptedHand(p, flex=flex)
     result, _, _ = await run_close(hand, cmd((99.0, 99.0, 99.0), 100.0, timeout=5.0))
     assert (result.reason, result.finger, result.seq) == ("ceiling", 2, expect)
+
+
+async def test_a_sample_the_bridge_refuses_costs_no_sleep_on_top_of_its_read() -> None:
+    # a blind finger (below SENSOR_FLOOR) from sample 3 on: each refused sample is a failed
+    # read, but the hand's read already waited for it; a sleep on top would halve the rate
+    # (and on the leashed sim clock aim past its hold: drivers/sim/clock.py). On a FakeClock
+    # that nobody advances, such a sleep would block the loop at the first refused sample.
+    blind = [p.copy() for p in QUIET]
+    for p in blind[3:]:
+        p[2, :] = -60.0
+    hand = ScriptedHand(blind)
+    clock = FakeClock()
+    bridge = Bridge(hand, clock, BridgeConfig(read_fail_limit=100.0))
+    loop = asyncio.create_task(bridge.run())
+    for _ in range(20 * len(blind)):
+        await asyncio.sleep(0)
+        if hand.i >= len(blind):
+            break
+    loop.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await loop
+    assert hand.i == len(blind), f"the loop stalled after {hand.i} reads"
+    assert bridge.latest is not None and bridge.latest.seq == 2  # the last one it vouched for
