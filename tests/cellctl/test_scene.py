@@ -31,15 +31,18 @@ from policies import features
 from policies.dataset import DemoWriter
 from tests.cellctl.supervisor_fakes import Rig
 
-# head 4 of the unseen batch, long, lying across the pick area's far edge (y_min = -250 mm)
-# and seen obliquely: cut at the edge it loses a good part of its length
-HEAD, POSE = 4, LettucePose(650.0, -200.0, 1.3, 0.0)
-
-
 def scene_world() -> World:
     world = World.from_options({"seed": 0}, FakeClock())
     world.use_batch("test")
     return world
+
+
+# the longest head of the unseen batch (chosen by its length, not by its place in the batch,
+# which moves whenever the sim draws one more property per head), lying across the pick area's
+# far edge (y_min = -250 mm) and seen obliquely: cut at the edge it loses a good part of its
+# length
+HEAD = max(scene_world().batch, key=lambda head: head.length).index
+POSE = LettucePose(650.0, -200.0, 1.3, 0.0)
 
 
 def place(world: World) -> Any:
