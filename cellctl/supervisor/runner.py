@@ -604,7 +604,19 @@ class Supervisor:
             self._halting = False
             self._pulse()
 
+    def _device_gone(self, device: str, state: str) -> DeviceError:
+        return DeviceError(f"the {device} went away during {state}; check its driver and "
+                           "link, then start or reset", device=device)
+
     async def _record_fault(self, err: BaseException, phase: str | None) -> None:
+        device = getattr(err, "device", None)
+        if (isinstance(err, DeviceTimeout) and not isinstance(err, PhaseTimeout)
+                and device in self.alive and not self.alive[device]):
+            # A device killed mid-call ends its call at once with no reply (zenoh finalises a
+            # query whose queryable left) and drops its liveliness token in the same instant;
+            # whichever reaches the loop first faults the cell. By now (motion halted) both
+            # have: the cause is the device gone, not a deadline nobody waited out.
+            err = self._device_gone(device, phase or self.state)
         if isinstance(err, CellError):
             info = err.to_dict()
         else:
@@ -636,9 +648,7 @@ class Supervisor:
             self._ready_sent = True
             self.health.ready("devices present")
         if not alive and self.state in ACTIVE_STATES:
-            await self._fault(DeviceError(f"the {device} went away during {self.state}; "
-                                          "check its driver and link, then start or reset",
-                                          device=device), cancel=True)
+            await self._fault(self._device_gone(device, self.state), cancel=True)
 
     async def _ready_timer(self) -> None:
         await self.clock.sleep(self.settings.supervisor.ready_timeout)

@@ -31,6 +31,7 @@ from policies import features
 from policies.dataset import DemoWriter
 from tests.cellctl.supervisor_fakes import Rig
 
+
 def scene_world() -> World:
     world = World.from_options({"seed": 0}, FakeClock())
     world.use_batch("test")

@@ -178,6 +178,49 @@ async def test_device_gone_mid_cycle_faults(rig: Rig, sup: Supervisor, device: s
     assert sup.state == "idle" and rig.arm.resets >= 1
 
 
+@pytest.mark.parametrize("token_first", [True, False])
+async def test_a_device_killed_mid_call_is_a_device_gone_whichever_arrives_first(
+        rig: Rig, sup: Supervisor, token_first: bool) -> None:
+    """A killed driver's call ends at once with no reply (a DeviceTimeout from the bus) in the
+    same instant its liveliness token goes: whichever reaches the loop first, the fault says
+    the device went away (the fault harness's driver-killed scenario raced on this)."""
+    move, stop = rig.arm.move, rig.arm.stop
+
+    async def killed(cmd: Any, timeout: float | None = None) -> Any:
+        if len(rig.arm.moves) < 2:
+            return await move(cmd, timeout)
+        if token_first:
+            rig.presence.set("arm", False)
+            for _ in range(20):
+                await asyncio.sleep(0)
+        raise DeviceTimeout("arm did not answer cell/c1/arm/cmd/move within 1.3 s",
+                            device="arm", key="cell/c1/arm/cmd/move")
+
+    async def stopped() -> None:
+        if not token_first:  # the token's loss reaches the loop while the fault halts motion
+            rig.presence.set("arm", False)
+            for _ in range(20):
+                await asyncio.sleep(0)
+        await stop()
+
+    rig.arm.move = killed  # type: ignore[method-assign]
+    rig.arm.stop = stopped  # type: ignore[method-assign]
+    await sup.start(cycles=1)
+    assert await settle(sup, "fault") == "fault"
+    assert sup.last_fault is not None
+    assert (sup.last_fault["error"], sup.last_fault["device"]) == ("DeviceError", "arm")
+    assert "went away" in sup.last_fault["message"]
+    assert rig.arm.stops >= 1 and rig.hand.stops >= 1
+
+
+async def test_a_timeout_of_a_device_still_present_stays_a_timeout(rig: Rig,
+                                                                    sup: Supervisor) -> None:
+    rig.gate.errors["move"] = (2, DeviceTimeout("arm did not answer", device="arm"))
+    await sup.start(cycles=1)
+    assert await settle(sup, "fault") == "fault"
+    assert sup.last_fault is not None and sup.last_fault["error"] == "DeviceTimeout"
+
+
 async def test_device_loss_while_idle_only_blocks_start(rig: Rig, sup: Supervisor) -> None:
     rig.presence.set("camera", False)
     await asyncio.sleep(0.01)
