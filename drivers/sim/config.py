@@ -60,10 +60,12 @@ class LettuceRanges:
     # how much taller the root end is than the leaf end (0 = symmetric profile); down to 0 for
     # some heads (lumpy tops, loose leaves standing up at the leaf end): the ends are ambiguous
     root_rise: tuple[float, float] = (0.0, 0.5)
-    # head mass, kg (market lettuce heads 0.3–0.7 kg: USDA FoodData Central, romaine "1 head"
-    # 626 g, iceberg "1 medium head" 539 g, butterhead "1 head" 163 g; the paper's batch looks
-    # like mid-size iceberg/romaine). Drawn, not integrated from the volume: the sim's volumes
-    # span 13× while real masses span ~2×
+    # head mass, kg: the 0.3–0.7 kg for market heads. Source checked: USDA National
+    # Nutrient Database for Standard Reference (Legacy), NDB 11253 "Lettuce, green leaf, raw":
+    # "head 360 g" (ndb.nal.usda.gov); the same database's iceberg (medium head ~539 g) and
+    # romaine (head ~626 g) portions are quoted from memory, not re-checked. The paper's batch
+    # looks like mid-size iceberg/romaine. Drawn, not integrated from the volume: the sim's
+    # volumes span 13× while real masses span ~2×
     mass: tuple[float, float] = (0.3, 0.7)
     # share of a head's place in the mass range set by its visible size (volume rank); the rest
     # is density nobody sees (air pockets, water content). Swept: bench/bench_testbed.py
@@ -102,7 +104,12 @@ class LettuceRanges:
 
 @dataclass
 class TactileConfig:
-    # per-sensor fixed offset σ, raw counts (TakkTile reads near zero, sometimes negative)
+    # per-sensor fixed offset σ, raw counts (TakkTile reads near zero, sometimes negative).
+    # Anchor for the noise below: Tenzer, Jentoft & Howe, "The Feel of MEMS Barometers", IEEE
+    # Robotics & Automation Magazine 21(3), 2014: TakkTile noise < 0.01 N, linearity < 1 %.
+    # 0.7 counts × newton_per_count (0.1) = 0.07 N: seven times the bare sensor's, for the
+    # pad and the finger's own vibration (not anchored; the sensor's range is not either:
+    # the 127 saturation is a public ReFlex simulation's)
     offset_sigma: float = 1.5
     # per-sample noise σ, raw counts
     noise_sigma: float = 0.7

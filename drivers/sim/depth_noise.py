@@ -4,6 +4,14 @@ feature tests, so both see the same sensor).
 Public figures this follows: depth error of a few millimetres near 1 m growing with range, zeros
 where depth is invalid (out of range, dropouts, dark/specular spots), and flying pixels along
 depth discontinuities (a pixel straddling an edge reports a depth between the two surfaces).
+Sources (Kinect v2, time of flight): Corti, Giancola, Mainetti & Sala, "A metrological
+characterization of the Kinect V2 time-of-flight camera", Robotics and Autonomous Systems 75
+(2016): the random uncertainty grows with depth and with the radial coordinate, 1.5 mm to tens
+of mm by scene; Sarbolandi, Lefloch & Kolb, "Kinect range sensing: structured-light versus
+time-of-flight Kinect", CVIU 139 (2015), arXiv 1505.05459: flying pixels, multipath, error vs
+incidence angle. Not modelled: the growth with incidence angle (the noise here depends on range
+only); the feature extractor is tested at 3–5× this noise (issue 9), which covers the heads'
+steep flanks.
 """
 
 from __future__ import annotations
@@ -17,7 +25,8 @@ from numpy.typing import NDArray
 
 @dataclass
 class DepthNoise:
-    # σ of depth noise at 1 m, mm (Kinect v2: ~1–3 mm near 1 m); grows with the square of range
+    # σ of depth noise at 1 m, mm (Kinect v2: ~1–3 mm near 1 m, Corti et al. 2016 above);
+    # grows with the square of range
     sigma_at_1m: float = 1.5
     # share of pixels that drop out to 0 at random (isolated invalid pixels)
     dropout: float = 0.01

@@ -150,7 +150,10 @@ ForceFn = Callable[[int, float, float], float]
 @dataclass
 class HandJoints:
     stall_force: float = 30.0
-    position_speed: float = 2.0  # rad/s for position targets (ReFlex default-ish)
+    # rad/s for position targets: the ReFlex driver's default motor speed, 3.0 rad/s (max 3.5)
+    # in RightHandRobotics/reflex-ros-pkg reflex/yaml/reflex_takktile.yaml, over its 1.42 motor
+    # gear ratio (reflex_driver/yaml/motor_constants.yaml) = 2.1 rad/s at the finger
+    position_speed: float = 2.0
     # rad/s²: a closing finger told to stop or slow down decelerates at this (inf = at once);
     # set by the sim hand backend from its config
     deceleration: float = math.inf
