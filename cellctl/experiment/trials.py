@@ -12,13 +12,13 @@ failure cause in the paper's §VI terms (:func:`failure_cause`).
 
 from __future__ import annotations
 
-import asyncio
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
 
+from cellctl.core.aio import wait_for
 from cellctl.core.bus import BusConfig, open_session
 from cellctl.core.errors import CellError
 from drivers.sim.lettuce import LettucePose
@@ -222,8 +222,8 @@ async def run_trials(policy: Any, schedule: Schedule, *, rate: float = 5.0, seed
                         before_n = len(rows)
                         if sup.state in ("fault", "aborted"):
                             await sup.reset(sender="experiment")
-                        await asyncio.wait_for(sup.run_cycles(len(schedule) - len(rows)),
-                                               timeout=(len(schedule) - len(rows)) * 60.0)
+                        await wait_for(sup.run_cycles(len(schedule) - len(rows)),
+                                       timeout=(len(schedule) - len(rows)) * 60.0)
                         stalls = stalls + 1 if len(rows) == before_n else 0
     finally:
         if tmp is not None:

@@ -26,6 +26,7 @@ is the backend's ``latency``, slept on sim time before the render.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import time
 from collections.abc import Iterator
