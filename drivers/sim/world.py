@@ -78,10 +78,12 @@ from policies.camera import CameraModel
 
 Array = NDArray[np.float64]
 G = 9.81  # m/s²
-# s a released head stays between the opening fingers before it is down on the table: it
-# drops only once they have let go of it (at 2 rad/s they clear it within ~75 ms). Dropping it
-# at once moved it under closed fingers: one sample up to 114 counts at every release
-RELEASE_FALL = 0.1
+# A released head stays between the opening fingers, where the hand let go of it, until it can
+# fall: no sensor presses it any more and none is in the way of its fall (World._fall_if_free).
+# Dropping it at once moved it under the closed fingers (one sample up to 114 counts at every
+# release); dropping it a fixed 0.1 s later moved it through fingertips still curled under its
+# bulge when the release is 30 mm up (the supervisor's place_height): 40 → 85 counts in one
+# sample, 103 in the fault harness, on a finger that was opening
 STATES = ("none", "on_table", "held", "placed", "dropped")
 
 
@@ -121,6 +123,7 @@ class World:
         self.lettuce: Lettuce | None = None
         self._pose: LettucePose | None = None
         self._down_at: float | None = None  # a released head is on the table from then on
+        self._falling = False  # released, still between the fingers (see _fall_if_free)
         self._attach: tuple[Array, float] | None = None  # (offset in tool frame, yaw offset)
         self.state = "none"
         self.bruised = False
@@ -188,6 +191,7 @@ class World:
         self.lettuce = lt
         self._pose = pose or LettucePose(x, y, yaw, 0.0)
         self._down_at = None
+        self._falling = False
         self._attach = None
         self.state = "on_table"
         self.bruised = self.slipped = False
@@ -205,6 +209,7 @@ class World:
     def clear_scene(self, t: float | None = None) -> None:
         """Nothing on the table (e.g. before a reference capture in a real-like flow)."""
         self.lettuce, self._pose, self._attach, self.state = None, None, None, "none"
+        self._falling = False
 
     # ------------------------------------------------------------------ poses
 
@@ -230,7 +235,7 @@ class World:
     # ------------------------------------------------------------------ contact physics
 
     def _finger_state(self, t: float) -> tuple[Array, float]:
-        key = (t, self.scene, self.state, self.arm.seq, self.joints.generation)
+        key = (t, self.scene, self.state, self.arm.seq, self.joints.generation, self._down_at)
         if self._flex_cache is None or self._flex_cache[0] != key:
             down = self._down_at is not None and t >= self._down_at
             static = None if self.arm.moving(t) else (self.scene, self.state, self.arm.seq,
@@ -273,7 +278,7 @@ class World:
         """Pressure, normals, local u of the 27 sensors and the slide (3,) of a head on the
         table: pushed by the first finger it slides along the closing axis (≤ max_slide)
         until the fingers' push balances the thumb's, as a real head does."""
-        key = (t, self.scene, self.state, self.arm.seq, self.joints.generation)
+        key = (t, self.scene, self.state, self.arm.seq, self.joints.generation, self._down_at)
         if self._contact_cache is not None and self._contact_cache[0] == key:
             return self._contact_cache[1]
         zero = np.zeros((N_FINGERS, N_SENSORS))
@@ -320,7 +325,7 @@ class World:
                 d = d + delta * proj
                 slide = delta * e3  # the body moved by δ along e
             elif self._held_slide is not None and (
-                    self.state == "held" or (self._down_at is not None and t < self._down_at)):
+                    self.state == "held" or self._falling):
                 # the slide it had at lift-off, carried with the tool (see _judge_lift), until
                 # the released head is down (it stays between the opening fingers till then)
                 delta, axis = self._held_slide
@@ -351,7 +356,33 @@ class World:
                                               f"{tc.bruise_dose:g} (held over "
                                               f"{tc.bruise_share:.0%} of {lt.damage_limit:.0f})"))
         self._carry_slip(t)
+        self._fall_if_free(t, p)
         return p
+
+    def _fall_if_free(self, t: float, p: Array) -> None:
+        """A released head falls to the table once the opening fingers have let go of it (no
+        sensor above contact) and none is in its way down (no sensor or fingertip inside it
+        where it will lie): until then fingertips curled under its bulge still carry it.
+        Checked at every look at the world (each 25 ms tactile sample while the hand node
+        runs), so it falls at most a sample late."""
+        if not self._falling or self.lettuce is None or self._pose is None:
+            return
+        tc = self.cfg.tactile
+        if float(p.max()) > tc.contact_threshold:
+            return
+        pos, rot = self.arm.pose_at(t)
+        flex, pre = self._finger_state(t)
+        geo = self.geometry
+        pts = np.concatenate([geo.sensor_points(pos, rot, flex, pre).reshape(-1, 3),
+                              geo.tips(pos, rot, flex, pre)])
+        lp = self._pose
+        q = LettucePose(lp.x, lp.y, lp.yaw, 0.0).to_local(pts)
+        depth, _ = self.lettuce.penetration_local(q)
+        if float(self._pressure_of(self.lettuce.stiffness_at(q[..., 0]), depth).max()) \
+                > tc.contact_threshold:
+            return
+        self._falling = False
+        self._down_at = t
 
     def _carry_slip(self, t: float) -> None:
         """A carried head slips out once the relaxed grip no longer carries its weight
@@ -364,8 +395,9 @@ class World:
             return
         lp = self.lettuce_pose(t)
         assert lp is not None
-        # it slides out of the closed fingers and is down at once (RELEASE_FALL is for a hand
-        # that opens around it: a head left in the air under moving fingers read 110 counts)
+        # it slides out of the closed fingers and is down at once (the wait in _fall_if_free
+        # is for a hand that opens around it: a head left in the air under moving fingers
+        # read 110 counts)
         self._pose = LettucePose(lp.x, lp.y, lp.yaw, lp.z)
         self._down_at = t
         self._attach = None
@@ -521,7 +553,8 @@ class World:
         lp = self.lettuce_pose(t)
         assert lp is not None
         self._pose = LettucePose(lp.x, lp.y, lp.yaw, lp.z)  # down once the fingers let go
-        self._down_at = t + RELEASE_FALL
+        self._down_at = None
+        self._falling = True
         self._attach = None
         px, py, _ = self.cfg.place_point
         if np.hypot(lp.x - px, lp.y - py) <= self.cfg.place_radius:
@@ -677,10 +710,11 @@ class World:
     def truth_at(self, t: float | None) -> Truth:
         t = self._t(t)
         self._settle_hand(t)
+        if self.lettuce is not None:
+            self._update(t)  # first: it may let a released head fall (_fall_if_free)
         lt, lp = self.lettuce, self.lettuce_pose(t)
         if lt is None or lp is None:
             raise ConfigError("no scene: call World.new_scene() first", field="scene")
-        self._update(t)
         return Truth(scene=self.scene, batch=self.batch_name, lettuce_index=lt.index,
                      centre=np.array([lp.x, lp.y, lp.z]), theta=float(lp.yaw),
                      length=lt.length, width=lt.width, height=lt.height,

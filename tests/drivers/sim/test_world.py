@@ -260,3 +260,56 @@ def test_a_released_head_leaves_the_opening_fingers_without_a_spike() -> None:
         assert w.truth_at((tick + 12) * w.period).centre[2] == 0.0
         released += 1
     assert released >= 3
+
+
+def _release_from(w: World, head: int, offset: float, height: float) -> list[float] | None:
+    """The teacher's grasp moved ``offset`` mm along the closing axis (as a learned pose is
+    off), closed, lifted, carried over the place point with the head's bottom ``height`` mm up,
+    opened: the per-sample peak raw value from the last held sample on (None: not held)."""
+    plan = SimTeacher(seed=1, inconsistent_share=0.0).intended(w.new_scene(head, t=0.0))
+    d2 = plan.rotation[:, 0].copy()
+    d2[2] = 0.0
+    pos = plan.position + offset * d2 / np.linalg.norm(d2)
+    w.hand_position(np.full(3, plan.f), plan.pre, 0.0)
+    t = w.move(pos + up(120.0), plan.rotation, 1000.0, 1.0).arrival
+    t = w.move(pos, plan.rotation, 1000.0, t).arrival
+    w.hand_velocity(np.full(3, 1.0), t)
+    tick = int(np.ceil(t / w.period))
+    while significant_pressure(w.hand_sample(tick * w.period, tick).pressure).max() \
+            < plan.spt.min() and tick * w.period < t + 4.0:
+        tick += 1
+    t = tick * w.period
+    w.hand_stop(t)
+    place = np.asarray(w.cfg.place_point)
+    for target in (pos + up(180.0), place + up(pos[2] + height)):
+        t = w.move(target, plan.rotation, 250.0, t).arrival
+    tick = int(np.ceil(t / w.period)) + 1
+    held = float(w.hand_sample(tick * w.period, tick).pressure.max())
+    if w.state != "held":
+        return None
+    w.hand_position(np.zeros(3), plan.pre, tick * w.period)
+    peaks = [held] + [float(w.hand_sample((tick + i) * w.period, tick + i).pressure.max())
+                      for i in range(1, 24)]
+    assert w.state in ("placed", "dropped")
+    return peaks
+
+
+@pytest.mark.parametrize(("head", "offset"), [(12, -11.0), (12, 4.0), (13, -12.0), (13, 8.0)])
+def test_a_head_released_30_mm_up_falls_only_once_the_fingers_are_clear(
+        head: int, offset: float) -> None:
+    """The supervisor releases with the head's bottom place_height (30 mm) above the table.
+    It used to fall a fixed 0.1 s after the hand began to open, through fingertips still
+    curled under its bulge: 40 → 85 counts in one sample on a finger that was opening (the
+    fault harness's monitor read 103 past the ceiling of 100 in arm-position-error)."""
+    from cellctl.settings import LayoutSettings
+
+    w = make(seed=0)
+    w.use_batch("test")
+    peaks = _release_from(w, head, offset, LayoutSettings().place_height)
+    assert peaks is not None, "the grasp did not hold: the case no longer tests a release"
+    rises = np.diff(peaks)
+    # the opening fingers only relieve the head: no sample presses harder than the one before
+    assert rises.max() < 5.0, (rises.max(), peaks)
+    assert peaks[0] > 30.0  # it was really held
+    # and it is down on the table once they have let go
+    assert w.truth_at(w.clock.now() + 100.0).centre[2] == 0.0
