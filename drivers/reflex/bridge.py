@@ -219,6 +219,10 @@ class CloseRun:
         self.t_phase = 0.0
         self.fast = [True] * N_FINGERS
         self.touched = [False] * N_FINGERS  # finger k has shown contact in this close
+        # finger k stopped on its own (predicted past the ceiling while another finger had yet
+        # to touch), and whether its stop has landed (its flex no longer moves)
+        self.held = [False] * N_FINGERS
+        self.rested = [False] * N_FINGERS
         self.velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
         cur_flex = [0.0] * N_FINGERS if latest is None else [float(f) for f in latest.flex]
         cur_pre = 0.0 if latest is None else float(latest.preshape)
@@ -298,6 +302,7 @@ class CloseRun:
                 return self._stop(s, "behind", -1)
         flex = s.flex.tolist()
         prev = self.prev_max
+        hold = False  # a finger was stopped on its own in this sample
         if prev is not None:
             # the hand samples every period whatever their arrival jitter (the ROS node's
             # hand_state comes in bursts after a /set_speed stall): time by sample count
@@ -315,8 +320,17 @@ class CloseRun:
                     if not touched[k] and flex[k] - pflex[k] > 1e-6:
                         free = True
             margin = self.cfg.free_margin if free else self.cfg.rise_margin
+            held, rested = self.held, self.rested
             for k in range(N_FINGERS):
                 hist = self.rises[k]
+                if held[k] and not rested[k]:
+                    if flex[k] - pflex[k] > 1e-6:
+                        # its own stop has not landed yet: the rise until it does was
+                        # predicted to stay under the ceiling when it was held
+                        continue
+                    # at rest: from now on its rise is the others pushing the head into it
+                    rested[k] = True
+                    hist.clear()
                 hist.append((mx[k] - prev[k]) / dt)
                 if len(hist) > window:
                     del hist[0]
@@ -330,7 +344,15 @@ class CloseRun:
                     la = self.latency + v * self.decel_time
                     if mx[k] + margin * rate * la >= ceiling:
                         self.lookahead = la
-                        return self._stop(s, "ceiling", k)
+                        if not (free and self.phase == CLOSING and not held[k]):
+                            return self._stop(s, "ceiling", k)
+                        # another finger has yet to touch: this one stops, the others close
+                        # on (stopping the whole hand here left them short of the head, 2–21
+                        # counts, and the head slipped, with a 50–100 ms late hand)
+                        held[k] = True
+                        hold = True
+                        if all(held):
+                            return self._stop(s, "ceiling", k)
             prev[0], prev[1], prev[2] = mx[0], mx[1], mx[2]
         else:
             self.prev_max = [mx[0], mx[1], mx[2]]
@@ -338,6 +360,9 @@ class CloseRun:
         self.prev_seq = s.seq
         if s.stamp - self.t0 >= self.cmd.timeout:
             return self._stop(s, "timeout", -1)
+        if hold:
+            self._set_velocity()
+            return SET_VELOCITY
         # --- motion
         if self.phase < 0:
             if self.precurl:
@@ -395,8 +420,9 @@ class CloseRun:
 
     def _set_velocity(self) -> None:
         f, sl = self.speed, self.final_speed
-        fa = self.fast
-        self.velocity = (f if fa[0] else sl, f if fa[1] else sl, f if fa[2] else sl)
+        fa, h = self.fast, self.held
+        self.velocity = (0.0 if h[0] else f if fa[0] else sl, 0.0 if h[1] else f if fa[1] else sl,
+                         0.0 if h[2] else f if fa[2] else sl)
 
     def _stop(self, s: TactileSample, reason: str, finger: int) -> int:
         self.reason = reason

@@ -519,6 +519,27 @@ async def test_a_late_hand_never_passes_the_ceiling(hand_kw: dict[str, Any],
     assert float(result.peak_after_stop.max()) == pytest.approx(after)
 
 
+@pytest.mark.parametrize("lag", [(0.0, 0.0), LATE, (0.13, 0.13)])
+async def test_a_finger_predicted_past_the_ceiling_stops_alone_and_the_others_reach_the_head(
+        lag: tuple[float, float]) -> None:
+    """Finger 0 lands early on a stiff root, fingers 1 and 2 far later on soft leaves. The
+    predictive ceiling stops finger 0 alone (they have yet to touch); they close on to their
+    threshold, the paper's stop. Stopping the whole hand there (the rule before) left them
+    short of the head, 0 counts: the head slipped. The ceiling still holds."""
+    hand = LateHand(FakeClock(), lag=lag, stiffness=(4.5, 1.0, 1.0),
+                    contact_at=(0.35, 0.9, 0.95))
+    thr = (99.0, 30.0, 30.0)
+    result, history = await close_on(hand, cmd(thr, 100.0, flex_start=0.3, timeout=4.0))
+    peak = max(float(s.pressure.max()) for s in history)
+    assert peak < 100.0, peak
+    assert result.reason == "threshold" and result.finger in (1, 2), result
+    assert float(result.spt[1:].max()) >= 30.0
+    # finger 0 was told to stop on its own, then the whole hand once a threshold was met
+    velocities = [e[1] for e in hand.events if e[0] == "velocity"]
+    assert any(v[0] == 0.0 and v[1] > 0.0 and v[2] > 0.0 for v in velocities), velocities
+    assert float(result.spt[0]) > 10.0  # it had pressed: its stop was the ceiling's
+
+
 @pytest.mark.parametrize("lag", [(0.0, 0.0), LATE])
 async def test_with_every_finger_touching_the_bridge_is_not_overcautious(
         lag: tuple[float, float]) -> None:
@@ -589,7 +610,17 @@ async def test_a_free_finger_still_closing_doubles_the_caution(free_closing: boo
                   * latency >= 100.0)
     hand = ScriptedHand(p, flex=flex)
     result, _, _ = await run_close(hand, cmd((99.0, 99.0, 99.0), 100.0, timeout=5.0))
-    assert (result.reason, result.finger, result.seq) == ("ceiling", 2, expect)
+    assert (result.reason, result.finger) == ("ceiling", 2)
+    if not free_closing:
+        assert result.seq == expect
+        return
+    # the per-finger stop: in sample `expect` finger 2 alone stops, finger 0 closes on; its
+    # scripted pressure rises on with its flex at rest (the head pushed into it): the next
+    # sample's rise stops the whole hand
+    reads = [i for i, e in enumerate(hand.events) if e[0] == "read"]
+    after = hand.events[reads[expect] + 1]
+    assert after[0] == "velocity" and after[1][2] == 0.0 and after[1][0] > 0.0, after
+    assert result.seq == expect + 1
 
 
 async def test_a_sample_the_bridge_refuses_costs_no_sleep_on_top_of_its_read() -> None:

@@ -169,7 +169,7 @@ def test_a_hand_that_stops_at_once_adds_no_look_ahead() -> None:
 
 
 @pytest.mark.parametrize(("flex1", "expected"), [
-    ((0.0, 0.05), STOP),  # finger 1 still closing
+    ((0.0, 0.05), SET_VELOCITY),  # finger 1 still closing: finger 0 stops on its own
     ((0.0, 0.0), NONE),   # finger 1 at rest
     ((0.3, 0.3), NONE),   # at rest away from zero: its flex, not its motion
 ])
@@ -177,7 +177,8 @@ def test_the_shipped_free_finger_margin_doubles_the_caution(flex1: tuple[float, 
                                                             expected: int) -> None:
     # finger 0 touches and rises 30 → 48 (18 counts): with the shipped rise margin 1.25 that
     # predicts 48 + 45 = 93; while finger 1, not touching yet, still closes, the shipped free
-    # margin 2.0 predicts 48 + 72 = 120 ≥ 100. Defaults as shipped: no margin passed.
+    # margin 2.0 predicts 48 + 72 = 120 ≥ 100: finger 0 stops (velocity 0), the others close
+    # on to reach the head (the per-finger stop). Defaults as shipped: no margin passed.
     r = run()
     contact = np.zeros((3, 9), bool)
     contact[0, :] = True
@@ -189,6 +190,9 @@ def test_the_shipped_free_finger_margin_doubles_the_caution(flex1: tuple[float, 
 
     assert r.step(s(0, 30.0, flex1[0])) == SET_VELOCITY
     assert r.step(s(1, 48.0, flex1[1])) == expected
+    stopped = expected == SET_VELOCITY
+    assert r.held == [stopped, False, False] and not r.stopped
+    assert (r.velocity[0] == 0.0) == stopped and r.velocity[1] > 0.0
 
 
 @pytest.mark.parametrize(("quiet", "failed"), [(0.15, False), (0.25, True)])
@@ -320,3 +324,60 @@ def test_a_finger_pressing_without_the_backends_flag_is_not_a_free_finger() -> N
     r = run()
     assert r.step(sample(0, (30.0, 0, 0), contact=False)) == SET_VELOCITY
     assert r.step(sample(1, (48.0, 0, 0), flex=(0.05, 0.0, 0.0), contact=False)) == NONE
+
+
+def _per_finger(seq: int, peak0: float, flex0: float, flex1: float, touch1: bool = False
+                ) -> TactileSample:
+    """Finger 0 pressing at ``peak0``; finger 1 not touching yet (unless ``touch1``)."""
+    x = sample(seq, (peak0, 0.0, 0.0), flex=(flex0, flex1, 0.0))
+    c = np.ones((3, 9), bool)
+    c[1, :] = touch1
+    x.contact = c
+    return x
+
+
+@pytest.mark.parametrize(("last", "expected", "why"), [
+    # finger 1 has touched and pushes the head into the stopped finger 0: 61 → 75 (14
+    # counts), plain margin now that no finger is free: 75 + 1.25·14·2 = 110 ≥ 100
+    ((75.0, True), STOP, "ceiling"),
+    # the same push, 61 → 66: 66 + 12.5 = 78.5, the close goes on (finger 1, touching, slows
+    # to the final speed)
+    ((66.0, True), SET_VELOCITY, ""),
+    # the hard ceiling on the stopped finger stops the whole hand, whatever the prediction
+    ((100.0, False), STOP, "ceiling"),
+])
+def test_a_finger_stopped_alone_is_watched_on_and_stops_the_hand(
+        last: tuple[float, bool], expected: int, why: str) -> None:
+    r = run()
+    assert r.step(_per_finger(0, 30.0, 0.0, 0.0)) == SET_VELOCITY  # closing starts
+    # 30 → 50 while finger 1 still closes free: free margin, 50 + 2·20·2 = 130 ≥ 100: finger
+    # 0 alone stops
+    assert r.step(_per_finger(1, 50.0, 0.02, 0.05)) == SET_VELOCITY
+    assert r.held == [True, False, False] and r.velocity[0] == 0.0 and not r.stopped
+    # its stop has not landed (its flex still moves): 50 → 60 was foreseen when it was held
+    # (60 + 2·10·2 = 100 would stop a finger not yet held)
+    assert r.step(_per_finger(2, 60.0, 0.04, 0.10)) == NONE
+    # at rest from here on: its earlier rise is forgotten (61 + 2·1·2 = 65)
+    assert r.step(_per_finger(3, 61.0, 0.04, 0.15)) == NONE
+    assert r.rested == [True, False, False]
+    peak, touch = last
+    assert r.step(_per_finger(4, peak, 0.04, 0.20, touch1=touch)) == expected
+    assert r.reason == why and (not why or r.finger == 0)
+
+
+def test_with_every_finger_touching_the_prediction_still_stops_the_whole_hand() -> None:
+    # no finger is free: nothing can land and push, nothing is gained by stopping one alone
+    r = run()
+    assert r.step(_per_finger(0, 30.0, 0.0, 0.0, touch1=True)) == SET_VELOCITY
+    assert r.step(_per_finger(1, 50.0, 0.02, 0.05, touch1=True)) == STOP
+    assert r.held == [False, False, False] and (r.reason, r.finger) == ("ceiling", 0)
+
+
+def test_a_threshold_met_by_a_finger_still_closing_stops_the_hand_with_one_held() -> None:
+    # the paper's stop is the whole gripper's, held finger or not
+    r = run()
+    r.thr = [99.0, 20.0, 99.0]
+    assert r.step(_per_finger(0, 30.0, 0.0, 0.0)) == SET_VELOCITY
+    assert r.step(_per_finger(1, 50.0, 0.02, 0.05)) == SET_VELOCITY
+    s = sample(2, (50.0, 21.0, 0.0), flex=(0.02, 0.10, 0.0))
+    assert r.step(s) == STOP and (r.reason, r.finger) == ("threshold", 1)
