@@ -75,10 +75,21 @@ class EmbeddedOptions:
             raise cfgmod.ConfigError("--inconsistent must be in [0, 0.5)", field="inconsistent")
 
 
+#: the embedded cell's simulated hand obeys as late as a real one: each command lands 50–100 ms
+#: after it is sent (the ReFlex hand node: 40–130 ms, drivers/base.py) and a closing finger
+#: slows at 10 rad/s² (swept, not anchored: docs/experiment.md). The bridge plans its stops with
+#: that latency and stops a finger predicted past the ceiling on its own while another has yet
+#: to touch (drivers/reflex/bridge.py); [hand] in the overrides replaces these keys
+EMBEDDED_HAND: dict[str, Any] = {"command_lag_min": 0.05, "command_lag_max": 0.10,
+                                 "deceleration": 10.0}
+
+
 def embedded_config(opts: EmbeddedOptions) -> cfgmod.Config:
-    data: dict[str, Any] = {"cell": {"cell_id": "sim1", "data_dir": str(opts.data_dir)}}
+    data: dict[str, Any] = {"cell": {"cell_id": "sim1", "data_dir": str(opts.data_dir)},
+                            "hand": dict(EMBEDDED_HAND)}
     for k, v in opts.overrides.items():
-        data[k] = v
+        data[k] = {**data[k], **v} if isinstance(v, dict) and isinstance(data.get(k), dict) \
+            else v
     return cfgmod.from_dict(data, source="<embedded default>")
 
 
