@@ -344,11 +344,17 @@ class CloseRun:
                     la = self.latency + v * self.decel_time
                     if mx[k] + margin * rate * la >= ceiling:
                         self.lookahead = la
-                        if not (free and self.phase == CLOSING and not held[k]):
+                        if not (free and self.phase == CLOSING and not held[k]) or any(
+                                touched[j] and not held[j] for j in range(N_FINGERS)
+                                if j != k):
+                            # no finger left to reach the head, or another one pressing on
+                            # it would push it on into this one: the whole hand stops
                             return self._stop(s, "ceiling", k)
-                        # another finger has yet to touch: this one stops, the others close
-                        # on (stopping the whole hand here left them short of the head, 2–21
-                        # counts, and the head slipped, with a 50–100 ms late hand)
+                        # it alone presses and another finger has yet to touch: this one
+                        # stops, the others close on (stopping the whole hand here left them
+                        # short of the head, 2–21 counts, and the head slipped, with a
+                        # 50–100 ms late hand). Landing within its stop latency they shove
+                        # the head into it: the free margin covers that, as for a whole stop
                         held[k] = True
                         hold = True
                         if all(held):

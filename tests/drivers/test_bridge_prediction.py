@@ -328,9 +328,11 @@ def test_a_finger_pressing_without_the_backends_flag_is_not_a_free_finger() -> N
 
 def _per_finger(seq: int, peak0: float, flex0: float, flex1: float, touch1: bool = False
                 ) -> TactileSample:
-    """Finger 0 pressing at ``peak0``; finger 1 not touching yet (unless ``touch1``)."""
+    """Finger 0 pressing at ``peak0``; finger 1 not touching yet (unless ``touch1``), finger 2
+    not touching, at rest."""
     x = sample(seq, (peak0, 0.0, 0.0), flex=(flex0, flex1, 0.0))
-    c = np.ones((3, 9), bool)
+    c = np.zeros((3, 9), bool)
+    c[0, :] = True
     c[1, :] = touch1
     x.contact = c
     return x
@@ -381,3 +383,15 @@ def test_a_threshold_met_by_a_finger_still_closing_stops_the_hand_with_one_held(
     assert r.step(_per_finger(1, 50.0, 0.02, 0.05)) == SET_VELOCITY
     s = sample(2, (50.0, 21.0, 0.0), flex=(0.02, 0.10, 0.0))
     assert r.step(s) == STOP and (r.reason, r.finger) == ("threshold", 1)
+
+
+def test_with_another_finger_pressing_the_prediction_stops_the_whole_hand() -> None:
+    # finger 2 touches too and closes on: stopping finger 0 alone would leave finger 2
+    # pushing the head into it (the late soak read 105 that way): the whole hand stops
+    r = run()
+    x0 = _per_finger(0, 30.0, 0.0, 0.0)
+    assert r.step(x0) == SET_VELOCITY
+    x1 = _per_finger(1, 50.0, 0.02, 0.05)
+    x1.pressure[2, 4] = 12.0  # finger 2 has touched (a sensor 12 counts above its start)
+    assert r.step(x1) == STOP
+    assert r.held == [False, False, False] and (r.reason, r.finger) == ("ceiling", 0)
