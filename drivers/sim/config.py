@@ -79,8 +79,17 @@ class LettuceRanges:
     stiffness_from_density: float = 0.5
     # per-sensor raw count above which the leaves bruise at once (a damage limit per head)
     damage_limit: tuple[float, float] = (70.0, 95.0)
-    # per-head factor on the pad↔leaf friction (wet or dry, waxy or not): unseen
+    # share of a head's place in the damage range set by its visible size (the volume rank the
+    # mass uses: bigger heads have thicker outer leaves); the rest is unseen (turgor, variety).
+    # Swept, not anchored (0 = wholly unseen, the bed before 2026-12-15 08:00)
+    damage_visible: float = 0.5
+    # per-head factor on the pad↔leaf friction (wet or dry, waxy or not)
     friction_scale: tuple[float, float] = (0.8, 1.2)
+    # share of a head's place in the friction range set by how it looks: a head taller than
+    # its footprint makes it (compact, smooth wrapped leaves) grips worse than a flat, open one
+    # whose crinkled leaves the pads bite into; the rest is unseen (wet or dry, waxy or not).
+    # Swept, not anchored (0 = wholly unseen, the bed before 2026-12-15 08:00)
+    friction_visible: float = 0.5
     # amplitude of the random lumps on the outline and surface, share of the size
     lumpiness: float = 0.05
 
@@ -99,6 +108,8 @@ class LettuceRanges:
         self.damage_limit = _range(s, "damage_limit", self.damage_limit, 1.0,
                                    TACTILE_SATURATION)
         self.friction_scale = _range(s, "friction_scale", self.friction_scale, 0.05, 5.0)
+        _num(s, "damage_visible", self.damage_visible, 0.0, 1.0)
+        _num(s, "friction_visible", self.friction_visible, 0.0, 1.0)
         _num(s, "lumpiness", self.lumpiness, 0.0, 0.3)
 
 

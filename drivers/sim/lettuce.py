@@ -67,7 +67,8 @@ class Lettuce:
         lo_w = ranges.length[0] * ranges.width_ratio[0]
         hi_w = ranges.length[1] * ranges.width_ratio[1]
         size = (width - lo_w) / max(hi_w - lo_w, 1e-9)
-        h_share = 0.55 * float(np.clip(size, 0, 1)) + 0.45 * float(rng.uniform())
+        tall = float(rng.uniform())  # taller than its footprint makes it: visible
+        h_share = 0.55 * float(np.clip(size, 0, 1)) + 0.45 * tall
         height = ranges.height[0] + (ranges.height[1] - ranges.height[0]) * h_share
         n = u(ranges.root_narrowing)
         r = u(ranges.root_rise)
@@ -84,8 +85,13 @@ class Lettuce:
 
         k_root = firm(ranges.root_stiffness)
         k_leaf = min(firm(ranges.leaf_stiffness), 0.8 * k_root)
-        damage = u(ranges.damage_limit)
-        fric = u(ranges.friction_scale)
+        # their unseen shares (one draw each, in the order the bed always drew them)
+        damage_unseen = float(rng.uniform())
+        fric_unseen = float(rng.uniform())
+        fv = ranges.friction_visible
+        f_lo, f_hi = ranges.friction_scale
+        fric = f_lo + (f_hi - f_lo) * (fv * (1.0 - tall) + (1 - fv) * fric_unseen)
+        damage = ranges.damage_limit[0]  # set below, from the size (the volume rank)
         # Normalise B and C so the widest footprint is `width` and the top is `height`.
         s = np.linspace(-1, 1, 401)
         bw = np.max((1 - n * s) * np.sqrt(1 - s**2))
@@ -106,6 +112,9 @@ class Lettuce:
         size = float(np.clip(np.log(vol / v_lo) / np.log(v_hi / v_lo), 0.0, 1.0))
         mv = ranges.mass_visible
         mass = ranges.mass[0] + (ranges.mass[1] - ranges.mass[0]) * (mv * size + (1 - mv) * dens)
+        dv = ranges.damage_visible
+        d_lo, d_hi = ranges.damage_limit
+        damage = d_lo + (d_hi - d_lo) * (dv * size + (1 - dv) * damage_unseen)
         return cls(index, length, width, height, a, b, c, n, r, amp, phase, k_root, k_leaf,
                    damage, mass / max(vol, 1e-12), vol, mass, com, fric)
 

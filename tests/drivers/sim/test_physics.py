@@ -45,3 +45,39 @@ def test_holding_near_the_limit_bruises_with_time_and_not_without() -> None:
     assert _carry({"bruise_share": 1.0})[0] == "success"
     out, why = _carry({"bruise_share": 0.3, "bruise_dose": 5.0})
     assert out == "bruised" and any("dose" in m for m in why), why
+
+
+@pytest.mark.parametrize(("shares", "visible"), [((0.0, 0.0), False), ((0.5, 0.5), True)])
+def test_friction_and_bruise_limit_follow_what_the_camera_sees_by_their_share(
+        shares: tuple[float, float], visible: bool) -> None:
+    """The issue: per-head friction and bruising limit correlate with what the camera sees,
+    not perfectly. Friction with how tall a head is for its footprint (height/width), the
+    bruise limit with its size (volume); at share 0 each is the plain uniform draw it was
+    (the same draws: every other property of every head is unchanged)."""
+    from drivers.sim.config import LettuceRanges
+    from drivers.sim.lettuce import make_batch
+
+    fv, dv = shares
+    heads = make_batch(400, 7, LettuceRanges(friction_visible=fv, damage_visible=dv))
+    old = make_batch(400, 7, LettuceRanges(friction_visible=0.0, damage_visible=0.0))
+    assert [(h.length, h.width, h.height, h.mass, h.root_stiffness) for h in heads] \
+        == [(h.length, h.width, h.height, h.mass, h.root_stiffness) for h in old]
+    tall = np.array([h.height / h.width for h in heads])
+    fric = np.array([h.friction_scale for h in heads])
+    vol = np.log([h.volume for h in heads])
+    dmg = np.array([h.damage_limit for h in heads])
+    r_f, r_d = np.corrcoef(tall, fric)[0, 1], np.corrcoef(vol, dmg)[0, 1]
+    if visible:
+        assert r_f < -0.3 and 0.4 < r_d < 0.95, (r_f, r_d)  # related, not determined
+    else:
+        assert abs(r_f) < 0.15 and abs(r_d) < 0.15, (r_f, r_d)
+    assert fric.min() >= 0.8 and fric.max() <= 1.2 and dmg.min() >= 70.0 and dmg.max() <= 95.0
+
+
+@pytest.mark.parametrize("field", ["friction_visible", "damage_visible"])
+def test_a_visible_share_outside_0_to_1_is_refused_by_name(field: str) -> None:
+    from cellctl.core.errors import ConfigError
+    from drivers.sim.config import LettuceRanges
+
+    with pytest.raises(ConfigError, match=field):
+        LettuceRanges(**{field: 1.5})  # type: ignore[arg-type]

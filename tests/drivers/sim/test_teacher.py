@@ -34,7 +34,9 @@ def test_consistent_plans_mostly_succeed() -> None:
 @pytest.mark.parametrize(("label", "max_success", "expected"), [
     ("wrong_orientation", 0.25, "slipped"),
     ("missed_position", 0.25, None),
-    ("wrong_end", 0.45, "slipped"),
+    # at most half: 7 of 16 with friction unseen, 8 of 16 since half of it follows the head's
+    # look (flat, open heads grip better, at the leaf end too)
+    ("wrong_end", 0.5, "slipped"),
     ("bad_grip", 0.1, None),
 ])
 def test_inconsistent_plans_mostly_fail(label: str, max_success: float,
