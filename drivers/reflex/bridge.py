@@ -223,6 +223,9 @@ class CloseRun:
         # to touch), and whether its stop has landed (its flex no longer moves)
         self.held = [False] * N_FINGERS
         self.rested = [False] * N_FINGERS
+        self.held_until = [0.0] * N_FINGERS  # sample time by which its stop has landed
+        self.hold_finger = -1  # the finger whose prediction first stopped the touching ones
+        self.touch_flex = [0.0] * N_FINGERS  # rad: each finger's flex at its first touch
         self.velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
         cur_flex = [0.0] * N_FINGERS if latest is None else [float(f) for f in latest.flex]
         cur_pre = 0.0 if latest is None else float(latest.preshape)
@@ -317,16 +320,19 @@ class CloseRun:
             for k in range(N_FINGERS):
                 if not touched[k]:
                     touched[k] = self._touching(k, rows[k]) or any(contact[k])
-                    if not touched[k] and flex[k] - pflex[k] > 1e-6:
+                    if touched[k]:
+                        self.touch_flex[k] = flex[k]
+                    elif flex[k] - pflex[k] > 1e-6:
                         free = True
             margin = self.cfg.free_margin if free else self.cfg.rise_margin
             held, rested = self.held, self.rested
             for k in range(N_FINGERS):
                 hist = self.rises[k]
                 if held[k] and not rested[k]:
-                    if flex[k] - pflex[k] > 1e-6:
-                        # its own stop has not landed yet: the rise until it does was
-                        # predicted to stay under the ceiling when it was held
+                    if hold or (flex[k] - pflex[k] > 1e-6 and s.stamp <= self.held_until[k]):
+                        # stopped in this sample, or its stop has not landed yet: the rise
+                        # until it does was predicted to stay under the ceiling when it was
+                        # held (watched again after the stop latency, moving or not)
                         continue
                     # at rest: from now on its rise is the others pushing the head into it
                     rested[k] = True
@@ -344,21 +350,34 @@ class CloseRun:
                     la = self.latency + v * self.decel_time
                     if mx[k] + margin * rate * la >= ceiling:
                         self.lookahead = la
-                        if not (free and self.phase == CLOSING and not held[k]) or any(
-                                touched[j] and not held[j] for j in range(N_FINGERS)
-                                if j != k):
-                            # no finger left to reach the head, or another one pressing on
-                            # it would push it on into this one: the whole hand stops
+                        if not (free and self.phase == CLOSING and not held[k]):
                             return self._stop(s, "ceiling", k)
-                        # it alone presses and another finger has yet to touch: this one
-                        # stops, the others close on (stopping the whole hand here left them
-                        # short of the head, 2–21 counts, and the head slipped, with a
-                        # 50–100 ms late hand). Landing within its stop latency they shove
-                        # the head into it: the free margin covers that, as for a whole stop
-                        held[k] = True
+                        # a finger has yet to touch: every finger that touches stops, as in a
+                        # whole-hand stop, and the free ones close on to reach the head
+                        # (stopping them too left them short of it, 2–21 counts, and the head
+                        # slipped, with a 50–100 ms late hand). One landing within the stop
+                        # latency shoves the head into the others: the free margin covers
+                        # that, as for a whole stop; one landing later is seen by them
+                        for j in range(N_FINGERS):
+                            # pressing: its sensors show it (a backend's contact flag at 1–2
+                            # counts held a finger that had not reached the head: a slip)
+                            if (j == k or self._touching(j, rows[j])) and not held[j]:
+                                held[j] = True
+                                self.held_until[j] = s.stamp + self.latency + vel[j] * \
+                                    self.decel_time
                         hold = True
+                        if self.hold_finger < 0:
+                            self.hold_finger = k
                         if all(held):
                             return self._stop(s, "ceiling", k)
+            if self.hold_finger >= 0 and all(
+                    held[j] or (touched[j] and flex[j] - self.touch_flex[j] >= self.cfg.max_travel)
+                    for j in range(N_FINGERS)):
+                # the fingers that closed on after the others stopped have reached the head and
+                # pressed max_travel into it: the close ends. Closing them on to their own
+                # threshold curled one under a head it had met on its flank, where the pressure
+                # rose 8× faster than any sample before showed (104 on a late hand)
+                return self._stop(s, "ceiling", self.hold_finger)
             prev[0], prev[1], prev[2] = mx[0], mx[1], mx[2]
         else:
             self.prev_max = [mx[0], mx[1], mx[2]]

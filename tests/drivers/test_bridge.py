@@ -523,17 +523,19 @@ async def test_a_late_hand_never_passes_the_ceiling(hand_kw: dict[str, Any],
 async def test_a_finger_predicted_past_the_ceiling_stops_alone_and_the_others_reach_the_head(
         lag: tuple[float, float]) -> None:
     """Finger 0 lands early on a stiff root, fingers 1 and 2 far later on soft leaves. The
-    predictive ceiling stops finger 0 alone (they have yet to touch); they close on to their
-    threshold, the paper's stop. Stopping the whole hand there (the rule before) left them
-    short of the head, 0 counts: the head slipped. The ceiling still holds."""
+    predictive ceiling stops finger 0 alone (they have yet to touch); they close on until they
+    meet their threshold (the paper's stop) or have pressed max_travel into the head. Stopping
+    the whole hand there (the rule before) left them short of the head, 0 counts: the head
+    slipped. The ceiling still holds."""
     hand = LateHand(FakeClock(), lag=lag, stiffness=(4.5, 1.0, 1.0),
                     contact_at=(0.35, 0.9, 0.95))
     thr = (99.0, 30.0, 30.0)
     result, history = await close_on(hand, cmd(thr, 100.0, flex_start=0.3, timeout=4.0))
     peak = max(float(s.pressure.max()) for s in history)
     assert peak < 100.0, peak
-    assert result.reason == "threshold" and result.finger in (1, 2), result
-    assert float(result.spt[1:].max()) >= 30.0
+    assert result.reason in ("threshold", "ceiling"), result
+    # fingers 1 and 2 pressed the head (the rule before: 0 counts)
+    assert float(result.peak_after_stop[1:].min()) >= 10.0, result.peak_after_stop
     # finger 0 was told to stop on its own, then the whole hand once a threshold was met
     velocities = [e[1] for e in hand.events if e[0] == "velocity"]
     assert any(v[0] == 0.0 and v[1] > 0.0 and v[2] > 0.0 for v in velocities), velocities

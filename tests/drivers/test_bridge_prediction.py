@@ -385,13 +385,47 @@ def test_a_threshold_met_by_a_finger_still_closing_stops_the_hand_with_one_held(
     assert r.step(s) == STOP and (r.reason, r.finger) == ("threshold", 1)
 
 
-def test_with_another_finger_pressing_the_prediction_stops_the_whole_hand() -> None:
+def test_every_touching_finger_stops_with_the_one_predicted_and_the_free_ones_go_on() -> None:
     # finger 2 touches too and closes on: stopping finger 0 alone would leave finger 2
-    # pushing the head into it (the late soak read 105 that way): the whole hand stops
+    # pushing the head into it (the late soak read 105 on 1 of 400 closes that way): both
+    # stop, as in a whole-hand stop; finger 1, free, closes on
     r = run()
     x0 = _per_finger(0, 30.0, 0.0, 0.0)
     assert r.step(x0) == SET_VELOCITY
     x1 = _per_finger(1, 50.0, 0.02, 0.05)
     x1.pressure[2, 4] = 12.0  # finger 2 has touched (a sensor 12 counts above its start)
-    assert r.step(x1) == STOP
-    assert r.held == [False, False, False] and (r.reason, r.finger) == ("ceiling", 0)
+    assert r.step(x1) == SET_VELOCITY
+    assert r.held == [True, False, True] and not r.stopped
+    assert r.velocity[0] == 0.0 and r.velocity[2] == 0.0 and r.velocity[1] > 0.0
+    # finger 2's flex keeps moving past its stop latency (1/16 s here): watched again, and its
+    # rise from 12 to 60 (60 + 2·48·2 ≥ 100) stops the whole hand
+    x2 = _per_finger(2, 50.0, 0.02, 0.10)
+    x2.pressure[2, 4] = 30.0
+    x2.flex[2] = 0.05
+    # within its stop latency: foreseen when it was held (finger 2's touch now slows it: it
+    # stays stopped)
+    assert r.step(x2) == SET_VELOCITY and r.velocity[2] == 0.0 and not r.stopped
+    x3 = _per_finger(3, 50.0, 0.02, 0.15)
+    x3.pressure[2, 4] = 60.0
+    x3.flex[2] = 0.10
+    x3.stamp = 1 / 32 + 1 / 16 + 0.001  # past the latency of its hold at sample 1
+    assert r.step(x3) == STOP and (r.reason, r.finger) == ("ceiling", 2)
+
+
+def test_a_finger_only_flagged_in_contact_is_not_stopped_with_the_pressing_one() -> None:
+    # finger 1's backend flags contact at 1–2 counts (it has not reached the head); finger 2
+    # is free and closing. Finger 0's prediction stops finger 0 only: finger 1 closes on
+    # (holding it too left it at 2 counts and the head slipped, in the embedded cell)
+    r = run()
+
+    def x(seq: int, peak0: float, flex: tuple[float, float, float]) -> TactileSample:
+        s = sample(seq, (peak0, 1.0, 0.0), flex=flex)
+        c = np.zeros((3, 9), bool)
+        c[0, :] = True
+        c[1, 0] = True
+        s.contact = c
+        return s
+
+    assert r.step(x(0, 30.0, (0.0, 0.0, 0.0))) == SET_VELOCITY
+    assert r.step(x(1, 50.0, (0.02, 0.05, 0.05))) == SET_VELOCITY
+    assert r.held == [True, False, False] and r.velocity[1] > 0.0 and r.velocity[2] > 0.0
