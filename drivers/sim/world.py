@@ -59,7 +59,6 @@ and tactile streams (noise is keyed by frame number and tactile tick).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -72,81 +71,20 @@ from drivers.sim.arm import ArmModel, Motion
 from drivers.sim.config import WorldConfig
 from drivers.sim.hand import N_FINGERS, N_SENSORS, HandGeometry, HandJoints
 from drivers.sim.lettuce import Lettuce, LettucePose, make_batch
+from drivers.sim.physics import dose_rate, relaxed_capacity
 from drivers.sim.render import Renderer, SceneView
+from drivers.sim.truth import Faults, GripEval, Truth
 from policies.camera import CameraModel
 
 Array = NDArray[np.float64]
 G = 9.81  # m/s²
-# s a released head stays between the opening fingers before it is down on the table: it
-# drops only once they have let go of it (at 2 rad/s they clear it within ~75 ms). Dropping it
-# at once moved it under closed fingers: one sample up to 114 counts at every release
-RELEASE_FALL = 0.1
+# A released head stays between the opening fingers, where the hand let go of it, until it can
+# fall: no sensor presses it any more and none is in the way of its fall (World._fall_if_free).
+# Dropping it at once moved it under the closed fingers (one sample up to 114 counts at every
+# release); dropping it a fixed 0.1 s later moved it through fingertips still curled under its
+# bulge when the release is 30 mm up (the supervisor's place_height): 40 → 85 counts in one
+# sample, 103 in the fault harness, on a finger that was opening
 STATES = ("none", "on_table", "held", "placed", "dropped")
-
-
-@dataclass
-class Faults:
-    """Seams for the fault-injection harness (set them, the sim backends honour them)."""
-
-    # (finger, sensor, raw value): that sensor reads this value whatever it touches
-    stuck_sensor: tuple[int, int, float] | None = None
-    # (finger, sensor): that sensor reads the saturation value
-    saturated_sensor: tuple[int, int] | None = None
-    # the camera returns no frame (SimCamera.capture raises DeviceTimeout)
-    no_frame: bool = False
-    # the next arm move ends in a protective stop at once (cleared when it fires)
-    stop_next_move: bool = False
-
-
-@dataclass
-class Truth:
-    """Ground truth of the current scene (for tests, the sim teacher and evaluation)."""
-
-    scene: int
-    batch: str
-    lettuce_index: int
-    centre: Array  # (3,) mm: footprint centre (z = the body's base height)
-    theta: float  # rad: direction of the major axis toward the root end
-    length: float  # mm
-    width: float  # mm
-    height: float  # mm
-    root_stiffness: float  # counts/mm
-    leaf_stiffness: float  # counts/mm
-    mass: float  # kg
-    weight: float  # N
-    damage_limit: float  # raw counts per sensor
-    com: Array  # (3,) mm, centre of mass on the table plane
-    state: str  # on_table | held | placed | dropped
-    bruised: bool
-    slipped: bool
-    peak_pressure: float  # highest true per-sensor pressure so far this scene, counts
-    events: list[tuple[float, str, str]] = field(default_factory=list)
-    lettuce: Lettuce | None = None  # the full shape model
-
-    @property
-    def success(self) -> bool:
-        """Placed at the place point without bruising (the cycle's goal)."""
-        return self.state == "placed" and not self.bruised
-
-    @property
-    def outcome(self) -> str:
-        if self.success:
-            return "success"
-        if self.bruised:
-            return "bruised"
-        if self.state == "on_table" and self.slipped:
-            return "slipped"
-        return self.state
-
-
-@dataclass
-class GripEval:
-    capacity: float  # N friction + support capacity
-    required: float  # N weight × margin × torque factor
-    squeeze: tuple[float, float]  # N: thumb side, finger side
-    mu: float
-    lever: float  # mm
-    holds: bool
 
 
 class World:
@@ -185,11 +123,17 @@ class World:
         self.lettuce: Lettuce | None = None
         self._pose: LettucePose | None = None
         self._down_at: float | None = None  # a released head is on the table from then on
+        self._falling = False  # released, still between the fingers (see _fall_if_free)
         self._attach: tuple[Array, float] | None = None  # (offset in tool frame, yaw offset)
         self.state = "none"
         self.bruised = False
         self.slipped = False
         self.peak_pressure = 0.0
+        self.dose = 0.0  # count·s of bruising pressure so far this scene (physics.dose_rate)
+        self._dose_t: float | None = None
+        self._lifted_at: float | None = None
+        # (δ mm, closing axis in the tool frame) of the slide a head had when lifted
+        self._held_slide: tuple[float, Array] | None = None
         self.events: list[tuple[float, str, str]] = []
         self.last_grip: GripEval | None = None
         self._contact_cache: tuple[Any, Any] | None = None
@@ -247,10 +191,13 @@ class World:
         self.lettuce = lt
         self._pose = pose or LettucePose(x, y, yaw, 0.0)
         self._down_at = None
+        self._falling = False
         self._attach = None
         self.state = "on_table"
         self.bruised = self.slipped = False
         self.peak_pressure = 0.0
+        self.dose, self._dose_t, self._lifted_at = 0.0, None, None
+        self._held_slide = None
         self.last_grip = None
         self.scene += 1
         self.events = [(t, "scene", f"lettuce {self.batch_name}[{lettuce_index}]")]
@@ -262,6 +209,7 @@ class World:
     def clear_scene(self, t: float | None = None) -> None:
         """Nothing on the table (e.g. before a reference capture in a real-like flow)."""
         self.lettuce, self._pose, self._attach, self.state = None, None, None, "none"
+        self._falling = False
 
     # ------------------------------------------------------------------ poses
 
@@ -287,7 +235,7 @@ class World:
     # ------------------------------------------------------------------ contact physics
 
     def _finger_state(self, t: float) -> tuple[Array, float]:
-        key = (t, self.scene, self.state, self.arm.seq, self.joints.generation)
+        key = (t, self.scene, self.state, self.arm.seq, self.joints.generation, self._down_at)
         if self._flex_cache is None or self._flex_cache[0] != key:
             down = self._down_at is not None and t >= self._down_at
             static = None if self.arm.moving(t) else (self.scene, self.state, self.arm.seq,
@@ -330,7 +278,7 @@ class World:
         """Pressure, normals, local u of the 27 sensors and the slide (3,) of a head on the
         table: pushed by the first finger it slides along the closing axis (≤ max_slide)
         until the fingers' push balances the thumb's, as a real head does."""
-        key = (t, self.scene, self.state, self.arm.seq, self.joints.generation)
+        key = (t, self.scene, self.state, self.arm.seq, self.joints.generation, self._down_at)
         if self._contact_cache is not None and self._contact_cache[0] == key:
             return self._contact_cache[1]
         zero = np.zeros((N_FINGERS, N_SENSORS))
@@ -353,6 +301,7 @@ class World:
             ne = float(np.linalg.norm(e3))
             if self.state == "on_table" and smax > 0 and ne > 1e-6 and np.any(d > -smax):
                 e3 /= ne
+
                 proj = n @ e3
 
                 def net(delta: float) -> float:  # push on the body along e (increasing)
@@ -375,6 +324,12 @@ class World:
                         delta = 0.5 * (lo + hi)
                 d = d + delta * proj
                 slide = delta * e3  # the body moved by δ along e
+            elif self._held_slide is not None and (
+                    self.state == "held" or self._falling):
+                # the slide it had at lift-off, carried with the tool (see _judge_lift), until
+                # the released head is down (it stays between the opening fingers till then)
+                delta, axis = self._held_slide
+                d = d + delta * (n @ (rot @ axis))
             p = self._pressure_of(k, d)
             out = (p, n, u, slide)
         self._contact_cache = (key, out)
@@ -384,12 +339,72 @@ class World:
         mx = float(p.max()) if p.size else 0.0
         if mx > self.peak_pressure:
             self.peak_pressure = mx
-        if (self.lettuce is not None and not self.bruised
-                and mx > self.lettuce.damage_limit):
+        lt, tc = self.lettuce, self.cfg.tactile
+        if lt is not None and self._dose_t is not None and t > self._dose_t:
+            # pressure held over time bruises too (physics.dose_rate), rectangle rule between
+            # looks at the world (every 25 ms tactile sample while the hand node runs)
+            self.dose += dose_rate(p, lt.damage_limit, tc.bruise_share) * (t - self._dose_t)
+        if self._dose_t is None or t > self._dose_t:
+            self._dose_t = t
+        if lt is not None and not self.bruised and mx > lt.damage_limit:
             self.bruised = True
             self.events.append((t, "bruised", f"{mx:.0f} counts > limit "
-                                              f"{self.lettuce.damage_limit:.0f}"))
+                                              f"{lt.damage_limit:.0f}"))
+        elif lt is not None and not self.bruised and self.dose > tc.bruise_dose:
+            self.bruised = True
+            self.events.append((t, "bruised", f"dose {self.dose:.1f} count·s > "
+                                              f"{tc.bruise_dose:g} (held over "
+                                              f"{tc.bruise_share:.0%} of {lt.damage_limit:.0f})"))
+        self._carry_slip(t)
+        self._fall_if_free(t, p)
         return p
+
+    def _fall_if_free(self, t: float, p: Array) -> None:
+        """A released head falls to the table once the opening fingers have let go of it (no
+        sensor above contact) and none is in its way down (no sensor or fingertip inside it
+        where it will lie): until then fingertips curled under its bulge still carry it.
+        Checked at every look at the world (each 25 ms tactile sample while the hand node
+        runs), so it falls at most a sample late."""
+        if not self._falling or self.lettuce is None or self._pose is None:
+            return
+        tc = self.cfg.tactile
+        if float(p.max()) > tc.contact_threshold:
+            return
+        pos, rot = self.arm.pose_at(t)
+        flex, pre = self._finger_state(t)
+        geo = self.geometry
+        pts = np.concatenate([geo.sensor_points(pos, rot, flex, pre).reshape(-1, 3),
+                              geo.tips(pos, rot, flex, pre)])
+        lp = self._pose
+        q = LettucePose(lp.x, lp.y, lp.yaw, 0.0).to_local(pts)
+        depth, _ = self.lettuce.penetration_local(q)
+        if float(self._pressure_of(self.lettuce.stiffness_at(q[..., 0]), depth).max()) \
+                > tc.contact_threshold:
+            return
+        self._falling = False
+        self._down_at = t
+
+    def _carry_slip(self, t: float) -> None:
+        """A carried head slips out once the relaxed grip no longer carries its weight
+        (physics.relaxed_capacity): it falls where it is."""
+        g, tc = self.last_grip, self.cfg.tactile
+        if self.state != "held" or g is None or self._lifted_at is None:
+            return
+        cap = relaxed_capacity(g.capacity, t - self._lifted_at, tc.relax_share, tc.relax_time)
+        if cap >= g.required / tc.hold_margin:
+            return
+        lp = self.lettuce_pose(t)
+        assert lp is not None
+        # it slides out of the closed fingers and is down at once (the wait in _fall_if_free
+        # is for a hand that opens around it: a head left in the air under moving fingers
+        # read 110 counts)
+        self._pose = LettucePose(lp.x, lp.y, lp.yaw, lp.z)
+        self._down_at = t
+        self._attach = None
+        self.state = "dropped"
+        self.slipped = True
+        self.events.append((t, "slipped", f"in the carry: relaxed capacity {cap:.1f} N < "
+                                          f"{g.required / tc.hold_margin:.1f} N"))
 
     def grip(self, t: float | None = None) -> GripEval:
         """Would the head come up with the gripper if it were lifted now?"""
@@ -406,7 +421,8 @@ class World:
         sq = force * np.abs(n @ d2)
         thumb, fingers = float(sq[2].sum()), float(sq[:2].sum())
         share = lt.root_share(u)
-        mu_s = tc.friction_leaf + (tc.friction_root - tc.friction_leaf) * share
+        mu_s = (tc.friction_leaf + (tc.friction_root - tc.friction_leaf) * share) \
+            * lt.friction_scale
         # Friction cone: a contact whose outward normal rises α above the horizontal can lift
         # at most N·(μ·cos α − sin α) — fingers pressing on the top slopes (α > atan μ) only
         # push down, those under the bulge (α < 0) cradle. Each side lifts with its own
@@ -459,8 +475,11 @@ class World:
         flex, pre = self._finger_state(t)
         geo = self.geometry
 
+        give = self.cfg.tactile.tip_give
+
         def lowest(pos: Array, rot: Array) -> float:
-            return float(min(pos[2], geo.tips(pos, rot, flex, pre)[:, 2].min()))
+            # compliant fingertips give tip_give mm against the table before the arm stops
+            return float(min(pos[2], geo.tips(pos, rot, flex, pre)[:, 2].min() + give))
 
         force_stop = ""
         if self.faults.stop_next_move:
@@ -482,9 +501,21 @@ class World:
         self._pose = lp
         if g.holds:
             pos, rot = self.arm.pose_at(t)
-            centre = np.array([lp.x, lp.y, lp.z])
-            self._attach = (rot.T @ (centre - pos), lp.yaw - self._tool_yaw(rot))
+            # Attached where it lay, its slide carried along as the same linear depth offset
+            # _contact applied on the table: moving the body rigidly by the slide instead
+            # changed the contact depths the linearised slide had (a 14 mm slide read 57
+            # counts before lift-off and 93 after, in the supervisor: a bruise made by the
+            # arithmetic, not by the grip).
+            centre = np.array([lp0.x, lp0.y, lp0.z])
+            self._attach = (rot.T @ (centre - pos), lp0.yaw - self._tool_yaw(rot))
+            e3 = rot[:, 0].copy()
+            e3[2] = 0.0
+            ne = float(np.linalg.norm(e3))
+            if ne > 1e-6:
+                e3 /= ne
+                self._held_slide = (float(slide @ e3), rot.T @ e3)
             self.state = "held"
+            self._lifted_at = t
             self.events.append((t, "lifted", f"capacity {g.capacity:.1f} N >= "
                                              f"{g.required:.1f} N"))
         else:
@@ -522,7 +553,8 @@ class World:
         lp = self.lettuce_pose(t)
         assert lp is not None
         self._pose = LettucePose(lp.x, lp.y, lp.yaw, lp.z)  # down once the fingers let go
-        self._down_at = t + RELEASE_FALL
+        self._down_at = None
+        self._falling = True
         self._attach = None
         px, py, _ = self.cfg.place_point
         if np.hypot(lp.x - px, lp.y - py) <= self.cfg.place_radius:
@@ -678,10 +710,11 @@ class World:
     def truth_at(self, t: float | None) -> Truth:
         t = self._t(t)
         self._settle_hand(t)
+        if self.lettuce is not None:
+            self._update(t)  # first: it may let a released head fall (_fall_if_free)
         lt, lp = self.lettuce, self.lettuce_pose(t)
         if lt is None or lp is None:
             raise ConfigError("no scene: call World.new_scene() first", field="scene")
-        self._update(t)
         return Truth(scene=self.scene, batch=self.batch_name, lettuce_index=lt.index,
                      centre=np.array([lp.x, lp.y, lp.z]), theta=float(lp.yaw),
                      length=lt.length, width=lt.width, height=lt.height,

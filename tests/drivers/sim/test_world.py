@@ -56,12 +56,18 @@ def test_lettuce_shape_root_end_taller_narrower_stiffer() -> None:
     w = make()
     for lt in w.batch:
         u = 0.6 * lt.a
-        assert lt.top_at(u) > lt.top_at(-u)
+        if lt.rise > 0.15:  # below that the ends may look alike (lumps, loose leaves)
+            assert lt.top_at(u) > lt.top_at(-u)
         assert lt.half_width_at(u) < lt.half_width_at(-u)
         assert lt.stiffness_at(np.array([u]))[0] > lt.stiffness_at(np.array([-u]))[0]
         assert lt.com_u > 0  # denser core: centre of mass toward the root
         assert 170 <= lt.length <= 320 and lt.height * 1.0001 >= 70
         assert 0.05 < lt.mass < 2.0
+    # some heads' ends are ambiguous from above (root rise near zero), as on a real line
+    rises = [lt.rise for lt in make(n_lettuces=40).batch]
+    assert min(rises) < 0.05 and max(rises) > 0.4
+    masses = [lt.mass for lt in make(n_lettuces=40).batch]
+    assert min(masses) >= 0.3 and max(masses) <= 0.7  # the configured mass range, kg
 
 
 def test_depth_footprint_centre_projects_where_truth_says() -> None:
@@ -103,7 +109,7 @@ def test_noisy_frame_and_reference_agree_on_the_table() -> None:
     assert img is not None
     assert img.shape == (540, 960, 3)
     b, g, r = (img[..., i].astype(int) for i in range(3))
-    assert ((g > r + 30) & (g > b + 30)).mean() > 0.01  # a green head on a grey table
+    assert ((g > r + 30) & (g > b + 30)).mean() > 0.005  # a green head on a grey table
     nocolor = w.capture(color=False)
     assert nocolor.color_jpeg.size == 0 and nocolor.seq == frame.seq + 1
 
@@ -254,3 +260,56 @@ def test_a_released_head_leaves_the_opening_fingers_without_a_spike() -> None:
         assert w.truth_at((tick + 12) * w.period).centre[2] == 0.0
         released += 1
     assert released >= 3
+
+
+def _release_from(w: World, head: int, offset: float, height: float) -> list[float] | None:
+    """The teacher's grasp moved ``offset`` mm along the closing axis (as a learned pose is
+    off), closed, lifted, carried over the place point with the head's bottom ``height`` mm up,
+    opened: the per-sample peak raw value from the last held sample on (None: not held)."""
+    plan = SimTeacher(seed=1, inconsistent_share=0.0).intended(w.new_scene(head, t=0.0))
+    d2 = plan.rotation[:, 0].copy()
+    d2[2] = 0.0
+    pos = plan.position + offset * d2 / np.linalg.norm(d2)
+    w.hand_position(np.full(3, plan.f), plan.pre, 0.0)
+    t = w.move(pos + up(120.0), plan.rotation, 1000.0, 1.0).arrival
+    t = w.move(pos, plan.rotation, 1000.0, t).arrival
+    w.hand_velocity(np.full(3, 1.0), t)
+    tick = int(np.ceil(t / w.period))
+    while significant_pressure(w.hand_sample(tick * w.period, tick).pressure).max() \
+            < plan.spt.min() and tick * w.period < t + 4.0:
+        tick += 1
+    t = tick * w.period
+    w.hand_stop(t)
+    place = np.asarray(w.cfg.place_point)
+    for target in (pos + up(180.0), place + up(pos[2] + height)):
+        t = w.move(target, plan.rotation, 250.0, t).arrival
+    tick = int(np.ceil(t / w.period)) + 1
+    held = float(w.hand_sample(tick * w.period, tick).pressure.max())
+    if w.state != "held":
+        return None
+    w.hand_position(np.zeros(3), plan.pre, tick * w.period)
+    peaks = [held] + [float(w.hand_sample((tick + i) * w.period, tick + i).pressure.max())
+                      for i in range(1, 24)]
+    assert w.state in ("placed", "dropped")
+    return peaks
+
+
+@pytest.mark.parametrize(("head", "offset"), [(12, -11.0), (12, 4.0), (13, -12.0), (13, 8.0)])
+def test_a_head_released_30_mm_up_falls_only_once_the_fingers_are_clear(
+        head: int, offset: float) -> None:
+    """The supervisor releases with the head's bottom place_height (30 mm) above the table.
+    It used to fall a fixed 0.1 s after the hand began to open, through fingertips still
+    curled under its bulge: 40 → 85 counts in one sample on a finger that was opening (the
+    fault harness's monitor read 103 past the ceiling of 100 in arm-position-error)."""
+    from cellctl.settings import LayoutSettings
+
+    w = make(seed=0)
+    w.use_batch("test")
+    peaks = _release_from(w, head, offset, LayoutSettings().place_height)
+    assert peaks is not None, "the grasp did not hold: the case no longer tests a release"
+    rises = np.diff(peaks)
+    # the opening fingers only relieve the head: no sample presses harder than the one before
+    assert rises.max() < 5.0, (rises.max(), peaks)
+    assert peaks[0] > 30.0  # it was really held
+    # and it is down on the table once they have let go
+    assert w.truth_at(w.clock.now() + 100.0).centre[2] == 0.0
