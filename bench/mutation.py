@@ -401,7 +401,32 @@ def scratch(work: Path, mod: Module) -> Path:
         fh.write("\n[tool.mutmut]\n")
         for k, v in conf.items():
             fh.write(f"{k} = {json.dumps(v)}\n")
+    conftest = work / "tests" / "conftest.py"
+    text = conftest.read_text() if conftest.exists() else ""
+    if "def pytest_collection_modifyitems" not in text:
+        conftest.write_text(text + _FASTEST_FIRST)
     return work
+
+
+# mutmut hands a mutant's tests to pytest as a set (in no order) with -x: the first failure
+# ends the run, so the fastest tests go first, by the durations mutmut's stats run recorded
+# (its state is in the forked worker). A killed mutant then costs its cheapest killing test,
+# not on average half of every test that reaches it.
+_FASTEST_FIRST = """
+
+import pytest as _pytest  # noqa: E402  (added by bench.mutation to its scratch copy)
+
+
+@_pytest.hookimpl(trylast=True)
+def pytest_collection_modifyitems(items):
+    try:
+        from mutmut.state import state
+    except ImportError:
+        return
+    took = state().duration_by_test
+    if took:
+        items.sort(key=lambda item: took.get(item.nodeid, 0.0))
+"""
 
 
 def _mutmut(work: Path, *args: str, log: Path | None = None, timeout: float | None = None
