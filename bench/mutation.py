@@ -86,6 +86,7 @@ MODULES: dict[str, Module] = {
     "consistency": Module(("policies/consistency.py",),
                           ("tests/policies/test_consistency.py",
                            "tests/policies/test_consistency_defaults.py",
+                           "tests/policies/test_consistency_parts.py",
                            # the scalers and the approximate cross-fit are exercised there
                            "tests/policies/test_scale.py")),
     # grouped cross-validation folds and the grouped subsample

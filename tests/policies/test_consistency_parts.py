@@ -1,0 +1,209 @@
+"""The residual test's parts, each against a reference written apart from it: the scaler against
+scikit-learn's StandardScaler, the cross-fit against scikit-learn's own cross-validated ε-SVR of
+a standardised target, the approximate cross-fit against the exact one, the rotation repair
+against a proper rotation's definition, and precision and recall at one rejected or one planted
+demonstration (where a ``max(1, n)`` guard and a ``max(2, n)`` one part)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from sklearn.compose import TransformedTargetRegressor
+from sklearn.model_selection import KFold
+from sklearn.preprocessing import StandardScaler
+from sklearn.svm import SVR
+
+import policies.consistency as pc
+from policies.consistency import (
+    CROSS_FIT_EXACT_MAX,
+    Scaler,
+    _cross_fit_approx,
+    _fit_predict,
+    _rotations,
+    cross_fit,
+    precision_recall,
+)
+
+# ----------------------------------------------------------------------------- the scaler
+
+
+def test_the_scaler_standardises_as_scikit_learn_does() -> None:
+    rng = np.random.default_rng(0)
+    # spreads from 0.5 (below 1: a threshold near 1 would show) to 80, means far from 0
+    x = rng.normal([3.0, -40.0, 250.0, 0.0], [0.5, 2.0, 80.0, 1.0], (60, 4))
+    x[:, 3] = 7.0  # a constant column: unit scale, as StandardScaler gives it
+    ours, ref = Scaler.fit(x), StandardScaler().fit(x)
+    np.testing.assert_allclose(ours.mean, ref.mean_, rtol=1e-12)
+    np.testing.assert_allclose(ours.scale, ref.scale_, rtol=1e-12)
+    np.testing.assert_allclose(ours.transform(x), ref.transform(x), atol=1e-12)
+
+
+def test_the_scaler_inverts_its_transform() -> None:
+    rng = np.random.default_rng(1)
+    x = rng.normal([3.0, -40.0, 250.0], [0.5, 2.0, 80.0], (30, 3))
+    sc = Scaler.fit(x)
+    z = sc.transform(x)
+    np.testing.assert_allclose(sc.inverse(z), x, rtol=1e-12)
+    np.testing.assert_allclose(sc.inverse(z.tolist()), x, rtol=1e-12)  # lists, as JSON gives
+
+
+def test_a_column_constant_but_for_float_rounding_is_not_blown_up() -> None:
+    """1e6 mm stored with last-bit noise (its spacing is 1.2e-10): not a spread to divide by,
+    or rounding becomes ±1 σ. The floor scales with the column's size."""
+    ulp = float(np.spacing(1e6))
+    x = np.column_stack([1e6 + ulp * np.array([0, 1, 0, 1, 1, 0]),
+                         np.arange(6, dtype=float)])
+    sc = Scaler.fit(x)
+    assert sc.scale[0] == 1.0
+    assert np.max(np.abs(sc.transform(x)[:, 0])) < 1e-9
+
+
+# ------------------------------------------------------------------------------ the cross-fit
+
+
+def _planted(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    x = rng.normal(0, 1, (n, 3))
+    y = np.column_stack([np.sin(x[:, 0]) * 30 + 200,  # mm-like, far from 0 and unit spread
+                         x[:, 1] * 0.2 - 5,
+                         np.full(n, 4.0)])  # a constant output: predicted as itself
+    return x, y
+
+
+def _reference(x: np.ndarray, y: np.ndarray, keep: np.ndarray, n_folds: int, seed: int,
+               c: float, gamma: float) -> np.ndarray:
+    """Out-of-fold predictions by scikit-learn alone: its ε-SVR on a target its StandardScaler
+    standardises, fitted on the kept rows of the other folds."""
+    pred = np.empty_like(y)
+    for tr, va in KFold(n_splits=min(n_folds, len(x)), shuffle=True,
+                        random_state=seed).split(x):
+        tr = tr[keep[tr]]
+        for k in range(y.shape[1]):
+            if np.ptp(y[tr, k]) == 0:  # StandardScaler leaves it at 0; SVR then predicts 0
+                pred[va, k] = y[tr[0], k]
+                continue
+            m = TransformedTargetRegressor(SVR(kernel="rbf", C=c, gamma=gamma, epsilon=0.1),
+                                           transformer=StandardScaler())
+            pred[va, k] = m.fit(x[tr], y[tr, k]).predict(x[va])
+    return pred
+
+
+def _assert_close(got: np.ndarray, want: np.ndarray, y: np.ndarray) -> None:
+    """Within 0.2 % of each output's spread: libsvm stops at a gradient tolerance (1e-3), so
+    the same problem standardised by another's arithmetic lands a hair apart."""
+    tol = 2e-3 * np.maximum(y.std(axis=0), 1e-9)
+    assert np.all(np.abs(got - want) <= tol), (np.max(np.abs(got - want), axis=0), tol)
+
+
+@pytest.mark.parametrize(("n", "n_folds", "seed", "dropped"), [
+    (40, 5, 0, ()),
+    (40, 3, 2, (1, 5, 9)),  # the dropped rows are predicted, never trained on
+    (4, 5, 1, ()),  # fewer demonstrations than folds: one per fold
+])
+def test_cross_fit_matches_scikit_learns_cross_validated_svr(
+        n: int, n_folds: int, seed: int, dropped: tuple[int, ...]) -> None:
+    x, y = _planted(n, seed)
+    keep = np.ones(n, dtype=bool)
+    if dropped:
+        y[list(dropped), 0] += 500.0  # wild: a model that trained on them would show it
+        keep[list(dropped)] = False
+    got = cross_fit(x, y, keep, n_folds, seed, c=3.0, gamma=0.2, n_jobs=1)
+    want = _reference(x, y, keep, n_folds, seed, c=3.0, gamma=0.2)
+    _assert_close(got, want, y[keep])
+
+
+def test_cross_fit_draws_its_folds_from_the_seed() -> None:
+    x, y = _planted(40, 0)
+    keep = np.ones(40, dtype=bool)
+    a = cross_fit(x, y, keep, 5, 3, c=3.0, gamma=0.2, n_jobs=1)
+    b = cross_fit(x, y, keep, 5, 3, c=3.0, gamma=0.2, n_jobs=1)
+    other = cross_fit(x, y, keep, 5, 4, c=3.0, gamma=0.2, n_jobs=1)
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a, other)
+
+
+@pytest.mark.parametrize(("y", "want"), [
+    ([5.0, 5.0, 5.0], 5.0),  # a constant target is its own prediction, not 0
+    ([-2.0], -2.0),  # one training row (a fold left with one kept demonstration)
+])
+def test_a_constant_target_predicts_itself(y: list[float], want: float) -> None:
+    x = np.arange(len(y), dtype=float)[:, None]
+    got = _fit_predict(x, np.array(y), np.array([[0.5], [9.0]]), c=3.0, gamma=0.5)
+    np.testing.assert_array_equal(got, [want, want])
+
+
+def test_a_target_with_a_small_spread_is_fitted_not_flattened() -> None:
+    """A spread of 0.5 (standardised targets have about 2) is signal: an ε-SVR fits it."""
+    x = np.linspace(-1, 1, 20)[:, None]
+    y = 0.25 * np.sign(x[:, 0])  # ptp 0.5
+    got = _fit_predict(x, y, x, c=10.0, gamma=2.0)
+    want = SVR(kernel="rbf", C=10.0, gamma=2.0, epsilon=0.1).fit(x, y).predict(x)
+    np.testing.assert_allclose(got, want)
+    assert np.ptp(got) > 0.2
+
+
+def test_the_approximate_cross_fit_matches_the_exact_one_when_every_row_is_a_landmark() -> None:
+    """Under CROSS_FIT_LANDMARKS training rows every row is a landmark: the approximate ε-SVR
+    solves the exact one's problem (in the policy's standardised units: within a few % of a
+    spread)."""
+    n = 60
+    x, y = _planted(n, 5)
+    keep = np.ones(n, dtype=bool)
+    keep[[2, 7]] = False
+    y[[2, 7], 0] += 500.0
+    folds = list(KFold(n_splits=5, shuffle=True, random_state=5).split(x))
+    got = _cross_fit_approx(x, y, keep, folds, 3.0, 0.2, seed=5)
+    want = _reference(x, y, keep, 5, 5, c=3.0, gamma=0.2)
+    spread = y[keep].std(axis=0)
+    err = np.max(np.abs(got - want), axis=0)
+    assert np.all(err[:2] < 0.05 * spread[:2]), (err, spread)
+    np.testing.assert_allclose(got[:, 2], 4.0)
+
+
+def test_above_the_exact_limit_the_cross_fit_goes_approximate(monkeypatch) -> None:
+    """The switch itself, at a limit lowered so that a test can cross it: below it the exact
+    libsvm path (scikit-learn's reference), above it the approximate one with the same folds."""
+    n = 50
+    x, y = _planted(n, 6)
+    keep = np.ones(n, dtype=bool)
+    folds = list(KFold(n_splits=5, shuffle=True, random_state=6).split(x))
+    assert CROSS_FIT_EXACT_MAX > 40
+    monkeypatch.setattr(pc, "CROSS_FIT_EXACT_MAX", 40)  # 40 training rows per fold: exact
+    _assert_close(cross_fit(x, y, keep, 5, 6, c=3.0, gamma=0.2, n_jobs=1),
+                  _reference(x, y, keep, 5, 6, c=3.0, gamma=0.2), y)
+    monkeypatch.setattr(pc, "CROSS_FIT_EXACT_MAX", 39)
+    keep[3] = False  # and the mask reaches the approximate path
+    np.testing.assert_array_equal(cross_fit(x, y, keep, 5, 6, c=3.0, gamma=0.2, n_jobs=1),
+                                  _cross_fit_approx(x, y, keep, folds, 3.0, 0.2, seed=6))
+
+
+# --------------------------------------------------------------------- the rotation repair
+
+
+def test_a_reflected_frame_is_repaired_to_a_proper_rotation() -> None:
+    """A left-handed frame (one axis flipped, as a noisy teacher's can come out) becomes the
+    nearest proper rotation: orthonormal with determinant +1, never a reflection."""
+    right = np.array([0, 0, -1, 1, 0, 0, 0, -1, 0], dtype=float)  # d1, d2, d3: top-down
+    left = right.copy()
+    left[0:3] *= -1  # d1 flipped
+    r = _rotations(np.vstack([right, left]))
+    for m in r:
+        np.testing.assert_allclose(m @ m.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(m) == pytest.approx(1.0)
+    # the proper one is itself: columns [d2 d3 d1]
+    np.testing.assert_allclose(r[0], np.stack([right[3:6], right[6:9], right[0:3]], axis=1),
+                               atol=1e-12)
+
+
+# ------------------------------------------------------------------- precision and recall
+
+
+@pytest.mark.parametrize(("rejected", "bad", "expected"), [
+    ([1, 0, 0, 0], [1, 1, 0, 0], (1.0, 0.5)),  # one rejected, and it is bad
+    ([1, 1, 0, 0], [1, 0, 0, 0], (0.5, 1.0)),  # one bad, and it is rejected
+    ([1, 1, 1, 0], [1, 1, 1, 1], (1.0, 0.75)),
+])
+def test_precision_and_recall_at_one(rejected: list[int], bad: list[int],
+                                     expected: tuple[float, float]) -> None:
+    got = precision_recall(np.array(rejected, bool), np.array(bad, bool))
+    assert got == pytest.approx(expected)
