@@ -304,6 +304,28 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
     ("consistency", "cross_fit", r">= CROSS_FIT_EXACT_MAX|sd >= 1e-12",
      "equivalent but at one value: exactly 2,500 training rows (either solver then), a spread "
      "of exactly 1e-12"),
+    ("consistency", "Scaler.fit", r"np\.where\(sd >= 1e-12 \* np\.maximum",
+     "equivalent but at one value: a spread of exactly 1e-12 of the column's size"),
+    ("consistency", "Scaler.inverse", r"np\.asarray\(z, (dtype=None)?\)",
+     "equivalent: the product with the float scale is float whatever z's dtype"),
+    ("consistency", "FilterResult.summary", r"^\+\s+(strict=(None|False))?\)\)\}\)$",
+     "equivalent: the robust scale has one entry per component by construction (z's "
+     "columns), so zip's strictness never acts"),
+    ("consistency", "_cross_fit_approx", r"0\.1, CROSS_FIT_LANDMARKS, 40, \)$",
+     "harmless: the landmark draw stays seeded (fit_approx's default, 0), so the filter stays "
+     "deterministic; only the option's seed no longer moves the landmarks (the folds it does)"),
+    ("consistency", "_cross_fit_approx", r"0\.1, CROSS_FIT_LANDMARKS, 41, seed\)$",
+     "harmless: one more iteration of the ADMM solver's 40, towards the same optimum"),
+    ("consistency", "cross_fit", r"np\.where\(sd > 1e-12, sd, 2\.0\)",
+     "equivalent: a column with sd ≤ 1e-12 standardises to a spread ≤ 1e-12 in either unit, "
+     "which _fit_predict fits as a constant: its prediction is the column's mean (± 1e-12)"),
+    ("consistency", "_fit_predict",
+     r"if \(len\(y_tr\)\) or True else 0\.0|if len\(y_tr\) else 1\.0",
+     "unreachable: np.ptp of an empty target raises before the branch, so the fallback for "
+     "no training rows never runs"),
+    ("consistency", "_rotations", r"det\[det == 0\] = (None|2\.0)|det\[det == 1\] = 1\.0",
+     "equivalent: u and vt are orthogonal, so det(u vt) is ±1 and its sign never 0: the guard "
+     "never acts (a 1 set to 1 changes nothing)"),
     ("artifact", "write_model", r"^\+\s+old = \"\"$",
      "equivalent: the exception is raised again right after, so nothing reads it"),
     ("bridge", "Bridge._watch_stall", r"if self\._run is not run:",

@@ -16,6 +16,10 @@ from sklearn.svm import SVR
 import policies.consistency as pc
 from policies.consistency import (
     CROSS_FIT_EXACT_MAX,
+    KEPT_INLIER,
+    REJECTED,
+    FilterResult,
+    OneClassModel,
     Scaler,
     _cross_fit_approx,
     _fit_predict,
@@ -207,3 +211,31 @@ def test_precision_and_recall_at_one(rejected: list[int], bad: list[int],
                                      expected: tuple[float, float]) -> None:
     got = precision_recall(np.array(rejected, bool), np.array(bad, bool))
     assert got == pytest.approx(expected)
+
+
+# ------------------------------------------------------------------------- the report summary
+
+
+def _result(g_d: list[float], g_s: list[float]) -> FilterResult:
+    keep = (np.array(g_d) > 0) | (np.array(g_s) < 0)  # eq. (3): as consistency_filter decides
+    model = OneClassModel(Scaler(np.zeros(2), np.ones(2)), 0.5, 0.05, np.zeros((0, 2)),
+                          np.zeros(0), 0.0)
+    reasons = [KEPT_INLIER if k else REJECTED for k in keep]
+    return FilterResult(keep, reasons, np.array(g_d), np.array(g_s), model, model, "relative")
+
+
+def test_the_summary_counts_a_decision_of_exactly_zero_as_the_filter_does() -> None:
+    """g_D = 0 is outside (kept only above 0), g_S = 0 is not a state outlier (below 0): the
+    report counts what the filter did at the boundary too."""
+    res = _result([0.0, 0.0, 0.4, -0.2], [0.0, 0.3, -0.1, 0.0])
+    s = res.summary()
+    assert list(res.keep) == [False, False, True, False]
+    assert s["n_d_outliers"] == 3
+    assert s["n_state_outliers"] == 1
+    assert (s["n_kept"], s["n_rejected"]) == (1, 3)
+    assert s["estimated_contamination"] == 0.75
+
+
+def test_the_summary_of_no_demonstrations_estimates_no_contamination() -> None:
+    s = _result([], []).summary()
+    assert (s["n_kept"], s["n_rejected"], s["estimated_contamination"]) == (0, 0, 0.0)
