@@ -306,6 +306,9 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
      "of exactly 1e-12"),
     ("consistency", "Scaler.fit", r"np\.where\(sd >= 1e-12 \* np\.maximum",
      "equivalent but at one value: a spread of exactly 1e-12 of the column's size"),
+    ("consistency", "Scaler.fit", r"np\.maximum\(2\.0, np\.abs\(mean\)\)",
+     "harmless: a floor of 1e-12 or 2e-12 of a column's size: both far above float rounding "
+     "(2e-16 of it) and far below any spread a sensor or a teacher makes"),
     ("consistency", "Scaler.inverse", r"np\.asarray\(z, (dtype=None)?\)",
      "equivalent: the product with the float scale is float whatever z's dtype"),
     ("consistency", "FilterResult.summary", r"^\+\s+(strict=(None|False))?\)\)\}\)$",

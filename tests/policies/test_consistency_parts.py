@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.distance import cdist
 from sklearn.compose import TransformedTargetRegressor
 from sklearn.model_selection import KFold
 from sklearn.preprocessing import StandardScaler
@@ -26,6 +27,7 @@ from policies.consistency import (
     _rotations,
     cross_fit,
     precision_recall,
+    sparse_states,
 )
 
 # ----------------------------------------------------------------------------- the scaler
@@ -197,6 +199,37 @@ def test_a_reflected_frame_is_repaired_to_a_proper_rotation() -> None:
     # the proper one is itself: columns [d2 d3 d1]
     np.testing.assert_allclose(r[0], np.stack([right[3:6], right[6:9], right[0:3]], axis=1),
                                atol=1e-12)
+
+
+# ---------------------------------------------------------------------- the sparse states
+
+
+def _sparse_reference(x: np.ndarray, z_max: float) -> np.ndarray:
+    """The clause as the module doc states it, from a full distance matrix: the 5th nearest
+    other state (fewer when there are fewer), its log distance's robust z above the median."""
+    n = len(x)
+    k = min(5, n - 1)
+    if k < 1:
+        return np.ones(n)
+    d = np.sort(cdist(x, x), axis=1)[:, k]  # column 0 is the state itself
+    ld = np.log(np.maximum(d, 1e-12))
+    mad = max(1.4826 * np.median(np.abs(ld - np.median(ld))), 1e-3)
+    return z_max - (ld - np.median(ld)) / mad
+
+
+@pytest.mark.parametrize("n", [40, 6, 4, 2])
+def test_sparse_states_are_judged_by_the_fifth_neighbour(n: int) -> None:
+    rng = np.random.default_rng(n)
+    x = rng.normal(0, 1, (n, 3))
+    x[0] = [6.0, 6.0, 6.0]  # far from the others
+    got = sparse_states(x, 3.0)
+    np.testing.assert_allclose(got, _sparse_reference(x, 3.0), rtol=1e-9, atol=1e-9)
+    if n == 40:
+        assert got[0] < 0 < float(np.median(got))
+
+
+def test_a_single_state_is_never_sparse() -> None:
+    np.testing.assert_array_equal(sparse_states(np.zeros((1, 3)), 3.0), [1.0])
 
 
 # ------------------------------------------------------------------- precision and recall
