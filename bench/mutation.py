@@ -652,11 +652,13 @@ _CAUGHT = {1: "killed", 3: "killed", -24: "timeout", 24: "timeout", 36: "timeout
            152: "timeout", 255: "timeout"}
 
 
-def resume_plan(mod: Module, old_work: Path) -> tuple[list[str], dict[str, int]]:
+def resume_plan(mod: Module, old_work: Path, keep: frozenset[str] = frozenset()
+                ) -> tuple[list[str], dict[str, int]]:
     """What to run to finish an earlier, cut-short run of ``mod`` whose scratch copy is
     ``old_work``: the mutants it did not check, the ones that survived (tests were added
-    since), and every mutant of a function whose code changed since (mutmut's own per-function
-    hashes decide). Returns (names to run, statuses carried over from the earlier run)."""
+    since) unless named in ``keep``, and every mutant of a function whose code changed since
+    (mutmut's own per-function hashes decide). Returns (names to run, statuses carried over
+    from the earlier run)."""
     import fnmatch
 
     from mutmut.mutation.file_mutation import mutate_file_contents
@@ -688,6 +690,8 @@ def resume_plan(mod: Module, old_work: Path) -> tuple[list[str], dict[str, int]]
             code = codes.get(name)
             if fn not in changed and code in _CAUGHT:
                 carried[_CAUGHT[code]] = carried.get(_CAUGHT[code], 0) + 1
+            elif fn not in changed and name in keep:
+                pass  # a survivor whose harmlessness is in its diff, which did not change
             else:
                 run.append(name)
     return run, carried
@@ -831,6 +835,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="finish an earlier run of one --module cut short by --timeout: WORK "
                          "is its scratch copy (<out>/work/<module>); runs the mutants it did "
                          "not check or that survived, and all of any function changed since")
+    ap.add_argument("--carry", type=Path, metavar="JSON",
+                    help="with --resume: an earlier report whose survivors that change only "
+                         "wording or logging, or that a reason explains, are carried over "
+                         "unrun while their function is unchanged")
     ap.add_argument("--merge", type=Path, nargs="+", metavar="JSON",
                     help="write the report from earlier runs' mutation.json files (survivors "
                          "classified again), running nothing")
@@ -857,13 +865,27 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit("bench.mutation: --resume needs exactly one --module")
         n = a.module[0]
         mod = MODULES[n]
-        todo, carried = resume_plan(mod, a.resume)
+        # --carry: an earlier report's survivors that change only wording or logging, or
+        # that a reason explains, stay survivors while their function is unchanged
+        kept: dict[str, dict[str, str]] = {}
+        if a.carry:
+            for m in json.loads(a.carry.read_text())["modules"]:
+                if m["module"] == n:
+                    prev = ModuleResult.from_dict(m)
+                    kept = {sv["mutant"]: sv for sv in prev.survivors
+                            if sv["kind"] in HARMLESS_KINDS or sv["why"]}
+        todo, carried = resume_plan(mod, a.resume, frozenset(kept))
+        kept = {k: v for k, v in kept.items() if k not in todo}
         print(f"[mutation] {n}: {sum(carried.values())} caught before and unchanged, "
-              f"{len(todo)} to run", flush=True)
+              f"{len(kept)} harmless or explained survivors carried, {len(todo)} to run",
+              flush=True)
         r = run_mutmut(n, Module(mod.files, mod.tests, tuple(todo), mod.forkserver),
                        a.out, a.jobs, a.timeout) if todo else ModuleResult(n)
         for k, v in carried.items():
             r.counts[k] = r.counts.get(k, 0) + v
+        for sv in kept.values():
+            r.counts[sv["status"]] = r.counts.get(sv["status"], 0) + 1
+            r.survivors.append(sv)
         if not a.no_declarations:
             run_declarations(n, mod, r, a.out, timeout=900)
         results.append(r)
