@@ -835,6 +835,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="finish an earlier run of one --module cut short by --timeout: WORK "
                          "is its scratch copy (<out>/work/<module>); runs the mutants it did "
                          "not check or that survived, and all of any function changed since")
+    ap.add_argument("--functions", metavar="F,G",
+                    help="with one --module: mutate only these functions (methods by name: "
+                         "_bounded, or Class.method) instead of its whole list")
     ap.add_argument("--carry", type=Path, metavar="JSON",
                     help="with --resume: an earlier report whose survivors that change only "
                          "wording or logging, or that a reason explains, are carried over "
@@ -860,7 +863,14 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     a.out.mkdir(parents=True, exist_ok=True)
     results = []
-    if a.resume:
+    if a.functions:
+        if not a.module or len(a.module) != 1:
+            raise SystemExit("bench.mutation: --functions needs exactly one --module")
+        mod = MODULES[a.module[0]]
+        globs = tuple(g for f in a.functions.split(",") if f.strip() for g in (
+            f"*.xǁ{f.strip().replace('.', 'ǁ')}__mutmut_*", f"*ǁ{f.strip()}__mutmut_*",
+            f"*.x_{f.strip()}__mutmut_*"))
+        MODULES[a.module[0]] = Module(mod.files, mod.tests, globs, mod.forkserver)
         if not a.module or len(a.module) != 1:
             raise SystemExit("bench.mutation: --resume needs exactly one --module")
         n = a.module[0]

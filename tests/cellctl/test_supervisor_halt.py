@@ -1,0 +1,140 @@
+"""How the supervisor bounds what it waits for and halts on a fault: which timeout a hung call
+is (the device's, or the phase's: never either), what the fault says, the short stop deadline a
+halt keeps even when a device's stop hangs, and one halt per fault however many arrive."""
+
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+
+from cellctl.core import aio
+from cellctl.core.errors import DeviceError
+from cellctl.supervisor import Supervisor
+from tests.cellctl.supervisor_fakes import Rig
+from tests.cellctl.test_supervisor import rig, settle, sup  # noqa: F401 (fixtures)
+
+
+# (gate verb, call index that hangs, phase, expected fault: error, device, timeout in s);
+# the config's deadlines are 5 s per device, capture_timeout 10 s; the home move from far
+# away is given longer than the capture phase, so the phase's own bound ends it first; the
+# arm's moves toward the lettuce get their deadline from their length (Mover: over 5 s)
+HANGS = [
+    ("move", 0, "capture", "PhaseTimeout", "cell", 10.0),
+    ("reference", 0, "capture", "DeviceTimeout", "camera", 5.0),
+    ("capture", 0, "capture", "DeviceTimeout", "camera", 5.0),
+    ("preshape", 0, "approach", "DeviceTimeout", "hand", 5.0),
+    ("move", 2, "approach", "DeviceTimeout", "arm", None),
+    ("open", 1, "place", "DeviceTimeout", "hand", 5.0),
+    ("capture", 1, "verify", "DeviceTimeout", "camera", 5.0),
+    ("move", 8, "stopping", "DeviceTimeout", "arm", 5.0),
+]
+
+
+@pytest.mark.parametrize(("verb", "index", "phase", "error", "device", "timeout"), HANGS)
+async def test_a_hung_call_is_the_timeout_of_whatever_bounds_it(
+        rig: Rig, sup: Supervisor, verb: str, index: int, phase: str, error: str,  # noqa: F811
+        device: str, timeout: float | None) -> None:
+    rig.gate.hang[verb] = index
+    await sup.start(cycles=1)
+    await aio.wait_for(rig.gate.entered.wait(), 5)
+    await sup.fake_clock.advance(60.0)  # type: ignore[attr-defined]
+    assert await settle(sup, "fault") == "fault"
+    f = sup.last_fault
+    assert f is not None
+    assert (f["error"], f["device"], f["state"]) == (error, device, phase)
+    if timeout is None:  # the move's own deadline: longer than the device's default
+        assert f["timeout"] > sup.deadlines[device]
+    else:
+        assert f["timeout"] == timeout
+    what = f"state {phase}" if device == "cell" else f"the {device} call"
+    assert f["message"] == (f"{what} took longer than {f['timeout']:.1f} s; check the "
+                            f"{device} and its driver")
+
+
+async def test_a_halt_gives_a_hung_stop_the_stop_deadline_not_the_devices(
+        rig: Rig, sup: Supervisor) -> None:  # noqa: F811
+    """A device whose stop never answers must not hold the cell out of abort for its whole
+    call deadline: the halt gives each stop stop_deadline (1 s, the arm's deadline is 5 s) and
+    logs the failure."""
+    stop_deadline = sup.settings.supervisor.stop_deadline
+    assert stop_deadline < sup.deadlines["arm"]
+    never = asyncio.Event()
+    hand_stops = rig.hand.stops
+
+    async def hung_stop() -> None:
+        rig.arm.stops += 1
+        await never.wait()
+
+    rig.arm.stop = hung_stop  # type: ignore[method-assign]
+    rig.gate.hang["move"] = 2
+    await sup.start(cycles=1)
+    await aio.wait_for(rig.gate.entered.wait(), 5)
+    abort = asyncio.create_task(sup.abort())
+    for _ in range(20):
+        await asyncio.sleep(0)
+    assert not abort.done()
+    await sup.fake_clock.advance(stop_deadline + 0.01)  # type: ignore[attr-defined]
+    assert await aio.wait_for(abort, 2) == "aborted"
+    assert rig.arm.stops == 1 and rig.hand.stops == hand_stops + 1  # both, at once
+
+
+async def test_faults_arriving_while_the_first_halts_make_one_fault(
+        rig: Rig, sup: Supervisor) -> None:  # noqa: F811
+    """A device lost while the cell is already halting for another fault (the arm's stop still
+    on its way) is not a second halt: one stop per device, the first fault's reason kept."""
+    release = asyncio.Event()
+
+    async def slow_stop() -> None:
+        rig.arm.stops += 1
+        await release.wait()
+
+    rig.arm.stop = slow_stop  # type: ignore[method-assign]
+    rig.gate.hang["move"] = 2
+    await sup.start(cycles=1)
+    await aio.wait_for(rig.gate.entered.wait(), 5)
+    rig.presence.set("camera", False)  # the first fault: halting, the arm's stop pending
+    for _ in range(20):
+        await asyncio.sleep(0)
+    assert rig.arm.stops == 1 and sup.state == "approach"
+    rig.presence.set("hand", False)  # a second one while the first halts
+    for _ in range(20):
+        await asyncio.sleep(0)
+    release.set()
+    assert await settle(sup, "fault") == "fault"
+    assert rig.arm.stops == 1 and rig.hand.stops == 1
+    assert sup.last_fault is not None and sup.last_fault["device"] == "camera"
+
+
+async def test_a_fault_after_the_cell_came_to_rest_changes_nothing(
+        rig: Rig, sup: Supervisor) -> None:  # noqa: F811
+    """A late fault (a phase's error landing once the cell was aborted) neither halts again
+    nor replaces what the operator sees."""
+    await sup.abort()
+    stops = (rig.arm.stops, rig.hand.stops)
+    await sup._fault(DeviceError("late", device="arm"))
+    assert sup.state == "aborted" and sup.last_fault is None
+    assert (rig.arm.stops, rig.hand.stops) == stops
+
+
+async def test_the_cell_faults_again_after_a_fault_was_reset(
+        rig: Rig, sup: Supervisor) -> None:  # noqa: F811
+    """The guard against a second halt ends with the halt: the next cycle's fault faults."""
+    for n in range(2):
+        # the move down to the lettuce: after the home move and the pre-grasp
+        rig.gate.hang["move"] = rig.gate.calls.get("move", 0) + 2
+        rig.gate.entered.clear()
+        await sup.start(cycles=1)
+        await aio.wait_for(rig.gate.entered.wait(), 5)
+        assert sup.state == "approach"
+        rig.presence.set("camera", False)
+        assert await settle(sup, "fault") == "fault"
+        assert sup.last_fault is not None and sup.last_fault["device"] == "camera"
+        rig.presence.set("camera", True)
+        await asyncio.sleep(0.01)
+        rig.gate.release.set()
+        await asyncio.sleep(0.01)
+        rig.gate.release.clear()
+        sup.last_fault = None
+        await sup.reset()
+        assert sup.state == "idle"
