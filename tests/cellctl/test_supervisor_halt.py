@@ -71,12 +71,16 @@ async def test_a_halt_gives_a_hung_stop_the_stop_deadline_not_the_devices(
     await sup.start(cycles=1)
     await aio.wait_for(rig.gate.entered.wait(), 5)
     abort = asyncio.create_task(sup.abort())
-    for _ in range(20):
-        await asyncio.sleep(0)
-    assert not abort.done()
-    await sup.fake_clock.advance(stop_deadline + 0.01)  # type: ignore[attr-defined]
-    assert await aio.wait_for(abort, 2) == "aborted"
-    assert rig.arm.stops == 1 and rig.hand.stops == hand_stops + 1  # both, at once
+    try:
+        for _ in range(20):
+            await asyncio.sleep(0)
+        assert not abort.done()
+        await sup.fake_clock.advance(stop_deadline + 0.01)  # type: ignore[attr-defined]
+        assert await aio.wait_for(asyncio.shield(abort), 2) == "aborted"
+        assert rig.arm.stops == 1 and rig.hand.stops == hand_stops + 1  # both, at once
+    finally:  # a failing check must not leave the cell's teardown waiting on the stop
+        never.set()
+        await aio.wait_for(abort, 5)
 
 
 async def test_faults_arriving_while_the_first_halts_make_one_fault(
@@ -93,14 +97,16 @@ async def test_faults_arriving_while_the_first_halts_make_one_fault(
     rig.gate.hang["move"] = 2
     await sup.start(cycles=1)
     await aio.wait_for(rig.gate.entered.wait(), 5)
-    rig.presence.set("camera", False)  # the first fault: halting, the arm's stop pending
-    for _ in range(20):
-        await asyncio.sleep(0)
-    assert rig.arm.stops == 1 and sup.state == "approach"
-    rig.presence.set("hand", False)  # a second one while the first halts
-    for _ in range(20):
-        await asyncio.sleep(0)
-    release.set()
+    try:
+        rig.presence.set("camera", False)  # the first fault: halting, the arm's stop pending
+        for _ in range(20):
+            await asyncio.sleep(0)
+        assert rig.arm.stops == 1 and sup.state == "approach"
+        rig.presence.set("hand", False)  # a second one while the first halts
+        for _ in range(20):
+            await asyncio.sleep(0)
+    finally:  # a failing check must not leave the cell's teardown waiting on the stop
+        release.set()
     assert await settle(sup, "fault") == "fault"
     assert rig.arm.stops == 1 and rig.hand.stops == 1
     assert sup.last_fault is not None and sup.last_fault["device"] == "camera"
