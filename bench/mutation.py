@@ -78,7 +78,7 @@ MODULES: dict[str, Module] = {
     "supervisor": Module(
         ("cellctl/supervisor/runner.py",),
         ("tests/cellctl/test_supervisor.py", "tests/cellctl/test_supervisor_safety.py",
-         "tests/cellctl/test_supervisor_races.py"),
+         "tests/cellctl/test_supervisor_races.py", "tests/cellctl/test_supervisor_halt.py"),
         names=tuple(f"cellctl.supervisor.runner.xǁSupervisorǁ{f}__mutmut_*" for f in (
             "start", "stop", "abort", "reset", "_fault", "_record_fault", "_device_changed",
             "_halt_motion", "_second_line_stop", "_bounded"))),

@@ -14,7 +14,6 @@ from cellctl.supervisor import Supervisor
 from tests.cellctl.supervisor_fakes import Rig
 from tests.cellctl.test_supervisor import rig, settle, sup  # noqa: F401 (fixtures)
 
-
 # (gate verb, call index that hangs, phase, expected fault: error, device, timeout in s);
 # the config's deadlines are 5 s per device, capture_timeout 10 s; the home move from far
 # away is given longer than the capture phase, so the phase's own bound ends it first; the
@@ -126,7 +125,7 @@ async def test_a_fault_after_the_cell_came_to_rest_changes_nothing(
 async def test_the_cell_faults_again_after_a_fault_was_reset(
         rig: Rig, sup: Supervisor) -> None:  # noqa: F811
     """The guard against a second halt ends with the halt: the next cycle's fault faults."""
-    for n in range(2):
+    for _ in range(2):
         # the move down to the lettuce: after the home move and the pre-grasp
         rig.gate.hang["move"] = rig.gate.calls.get("move", 0) + 2
         rig.gate.entered.clear()
@@ -144,3 +143,45 @@ async def test_the_cell_faults_again_after_a_fault_was_reset(
         sup.last_fault = None
         await sup.reset()
         assert sup.state == "idle"
+
+
+async def test_an_internal_error_faults_the_cell_named_as_one(
+        rig: Rig, sup: Supervisor) -> None:  # noqa: F811
+    """A bug in a phase (not a CellError) still faults with motion stopped, and the fault
+    names the exception's type and says it is internal: in last_fault, the published event
+    and the cycle's record alike."""
+    events: list[dict[str, object]] = []
+    sup.event_hooks.append(events.append)
+    rig.gate.errors["capture"] = (0, RuntimeError("index 3 is out of bounds"))
+    await sup.start(cycles=1)
+    assert await sup.wait_resting(5) == "fault"
+    want = {"error": "RuntimeError", "message": "internal error: index 3 is out of bounds",
+            "state": "capture"}
+    assert sup.last_fault == want
+    assert [e for e in events if e["kind"] == "fault"] == [{"kind": "fault", **want}]
+    assert sup.cycle is not None and sup.cycle.outcome == "fault"
+    assert sup.cycle.fault == "RuntimeError: internal error: index 3 is out of bounds"
+    assert rig.arm.stops == 1 and rig.hand.stops == 1
+
+
+async def test_a_device_lost_mid_cycle_is_published_and_recorded(
+        rig: Rig, sup: Supervisor) -> None:  # noqa: F811
+    events: list[dict[str, object]] = []
+    sup.event_hooks.append(events.append)
+    rig.gate.hang["move"] = 2
+    await sup.start(cycles=1)
+    await aio.wait_for(rig.gate.entered.wait(), 5)
+    rig.presence.set("camera", False)
+    assert await settle(sup, "fault") == "fault"
+    assert {"kind": "device", "device": "camera", "alive": False} in events
+    assert not sup.machine.all_devices_present
+    message = ("the camera went away during approach; check its driver and link, then start "
+               "or reset")
+    faults = [e for e in events if e["kind"] == "fault"]
+    assert faults == [{"kind": "fault", "error": "DeviceError", "message": message,
+                       "device": "camera", "state": "approach"}]
+    assert sup.cycle is not None and sup.cycle.fault == f"DeviceError: {message}"
+    rig.presence.set("camera", True)
+    await asyncio.sleep(0.01)
+    assert {"kind": "device", "device": "camera", "alive": True} in events
+    assert sup.machine.all_devices_present
