@@ -617,10 +617,20 @@ class ModuleResult:
 
 def run_mutmut(name: str, mod: Module, out: Path, jobs: int, timeout: float) -> ModuleResult:
     work = scratch(out / "work" / name, mod)
-    res = ModuleResult(name)
     t0 = time.monotonic()
-    res.partial = _mutmut(work, "run", "--max-children", str(jobs), *mod.names,
-                          log=out / f"{name}.mutmut.log", timeout=timeout) == "timeout"
+    partial = _mutmut(work, "run", "--max-children", str(jobs), *mod.names,
+                      log=out / f"{name}.mutmut.log", timeout=timeout) == "timeout"
+    res = collect(name, mod, work)
+    res.partial = res.partial or partial
+    res.seconds = time.monotonic() - t0
+    return res
+
+
+def collect(name: str, mod: Module, work: Path) -> ModuleResult:
+    """The result of a mutmut run in the scratch copy ``work`` (finished or stopped): its
+    statuses and every survivor's diff; partial when some of ``mod``'s mutants are not
+    checked."""
+    res = ModuleResult(name)
     listing = _mutmut(work, "results", "--all", "true", timeout=600)
     globs = mod.names
     import fnmatch
@@ -643,7 +653,7 @@ def run_mutmut(name: str, mod: Module, out: Path, jobs: int, timeout: float) -> 
             res.survivors.append({"mutant": mutant, "status": status, "function": fn,
                                   "kind": kind, "why": _explain(name, fn, diff),
                                   "diff": diff.strip()})
-    res.seconds = time.monotonic() - t0
+    res.partial = res.counts.get("not checked", 0) > 0
     return res
 
 
@@ -838,6 +848,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--functions", metavar="F,G",
                     help="with one --module: mutate only these functions (methods by name: "
                          "_bounded, or Class.method) instead of its whole list")
+    ap.add_argument("--collect", type=Path, metavar="WORK",
+                    help="with one --module: write the report of a mutmut run stopped by hand "
+                         "from its scratch copy WORK, running nothing (with --resume OLD: the "
+                         "run was that resume, OLD's caught mutants are carried)")
     ap.add_argument("--carry", type=Path, metavar="JSON",
                     help="with --resume: an earlier report whose survivors that change only "
                          "wording or logging, or that a reason explains, are carried over "
@@ -871,6 +885,25 @@ def main(argv: list[str] | None = None) -> int:
             f"*.xǁ{f.strip().replace('.', 'ǁ')}__mutmut_*", f"*ǁ{f.strip()}__mutmut_*",
             f"*.x_{f.strip()}__mutmut_*"))
         MODULES[a.module[0]] = Module(mod.files, mod.tests, globs, mod.forkserver)
+    if a.collect:
+        if not a.module or len(a.module) != 1:
+            raise SystemExit("bench.mutation: --collect needs exactly one --module")
+        n = a.module[0]
+        mod = MODULES[n]
+        carried: dict[str, int] = {}
+        if a.resume:
+            todo, carried = resume_plan(mod, a.resume)
+            mod = Module(mod.files, mod.tests, tuple(todo), mod.forkserver)
+        r = collect(n, mod, a.collect)
+        for k, v in carried.items():
+            r.counts[k] = r.counts.get(k, 0) + v
+        if not a.no_declarations:
+            run_declarations(n, MODULES[n], r, a.out, timeout=900)
+        results.append(r)
+        write_report(a.out, results)
+        print(f"[mutation] report: {a.out / 'mutation.md'}")
+        return 0
+    if a.resume:
         if not a.module or len(a.module) != 1:
             raise SystemExit("bench.mutation: --resume needs exactly one --module")
         n = a.module[0]
