@@ -306,6 +306,23 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
      "of exactly 1e-12"),
     ("consistency", "Scaler.fit", r"np\.where\(sd >= 1e-12 \* np\.maximum",
      "equivalent but at one value: a spread of exactly 1e-12 of the column's size"),
+    ("consistency", "residual_filter", r"^\+\s+(score|z|scale) = None$",
+     "equivalent: overwritten in the first round, and FilterOptions requires one at least "
+     "(iterations >= 1)"),
+    ("consistency", "residual_filter",
+     r"cross_fit\(x, rel, keep, opt\.n_folds, opt\.seed, opt\.residual_c, gamma, (None)?\)",
+     "equivalent: residual_filter's own n_jobs is None by default, as passed either way "
+     "(cross_fit takes None as every core)"),
+    ("consistency", "residual_filter",
+     r"np\.median\(comp\[keep\], (axis=None)?\)|comp\[keep\] \+ med|z = \(comp \+ med\)",
+     "harmless: the ε-SVR fits a conditional median, so the out-of-fold residuals' medians "
+     "sit within 0.1 robust σ of 0 in every component (measured on the planted "
+     "400-demonstration set); subtracting, adding or pooling them moves a z by under 0.1 "
+     "against a cutoff of 3"),
+    ("consistency", "residual_filter", r"new = score < opt\.cutoff|d_out = score >= opt\.cutoff",
+     "equivalent but at one value: a score of exactly the cutoff"),
+    ("consistency", "residual_filter", r"\(g_s <= 0\)|elif g_s\[i\] <= 0:",
+     "equivalent but at one value: a sparse-state score of exactly 0"),
     ("consistency", "Scaler.fit", r"np\.maximum\(2\.0, np\.abs\(mean\)\)",
      "harmless: a floor of 1e-12 or 2e-12 of a column's size: both far above float rounding "
      "(2e-16 of it) and far below any spread a sensor or a teacher makes"),
@@ -662,45 +679,51 @@ _CAUGHT = {1: "killed", 3: "killed", -24: "timeout", 24: "timeout", 36: "timeout
            152: "timeout", 255: "timeout"}
 
 
-def resume_plan(mod: Module, old_work: Path, keep: frozenset[str] = frozenset()
+def resume_plan(mod: Module, old_works: Path | list[Path], keep: frozenset[str] = frozenset()
                 ) -> tuple[list[str], dict[str, int]]:
-    """What to run to finish an earlier, cut-short run of ``mod`` whose scratch copy is
-    ``old_work``: the mutants it did not check, the ones that survived (tests were added
-    since) unless named in ``keep``, and every mutant of a function whose code changed since
-    (mutmut's own per-function hashes decide). Returns (names to run, statuses carried over
-    from the earlier run)."""
+    """What to run to finish earlier, cut-short runs of ``mod`` whose scratch copies are
+    ``old_works`` (a resume's own copy, then the run it resumed, and so on): the mutants none
+    of them caught, the ones that survived (tests were added since) unless named in ``keep``,
+    and every mutant of a function whose code changed since (mutmut's own per-function hashes
+    decide). Returns (names to run, statuses carried over from the earlier runs)."""
     import fnmatch
 
     from mutmut.mutation.file_mutation import mutate_file_contents
     from mutmut.utils.format_utils import get_mutant_name, mangled_name_from_mutant_name
 
+    works = [old_works] if isinstance(old_works, Path) else list(old_works)
     run: list[str] = []
     carried: dict[str, int] = {}
     for f in mod.files:
-        meta_path = old_work / "mutants" / (f + ".meta")
-        try:
-            old = json.loads(meta_path.read_text())
-        except (OSError, ValueError) as err:
-            raise SystemExit(f"bench.mutation: --resume: cannot read {meta_path} ({err}); "
-                             "give the scratch copy (<out>/work/<module>) of an earlier run of "
-                             "this module") from err
+        olds = []
+        for old_work in works:
+            meta_path = old_work / "mutants" / (f + ".meta")
+            try:
+                olds.append(json.loads(meta_path.read_text()))
+            except (OSError, ValueError) as err:
+                raise SystemExit(f"bench.mutation: --resume: cannot read {meta_path} ({err}); "
+                                 "give the scratch copy (<out>/work/<module>) of an earlier "
+                                 "run of this module") from err
         here = Path.cwd()
-        os.chdir(old_work)  # mutmut reads its config (what not to mutate) from the cwd
+        os.chdir(works[0])  # mutmut reads its config (what not to mutate) from the cwd
         try:
             now = mutate_file_contents(f, (ROOT / f).read_text())
         finally:
             os.chdir(here)
-        old_hash, codes = old["hash_by_function_name"], old["exit_code_by_key"]
-        changed = {fn for fn, h in now.hash_by_function_name.items() if old_hash.get(fn) != h}
+        changed = [{fn for fn, h in now.hash_by_function_name.items()
+                    if old["hash_by_function_name"].get(fn) != h} for old in olds]
         for short in now.mutant_names:
             name = get_mutant_name(Path(f), short)
             if mod.names and not any(fnmatch.fnmatch(name, g) for g in mod.names):
                 continue
             fn = mangled_name_from_mutant_name(name).rpartition(".")[2]
-            code = codes.get(name)
-            if fn not in changed and code in _CAUGHT:
+            caught = [old["exit_code_by_key"].get(name) for old, ch in zip(olds, changed,
+                                                                            strict=True)
+                      if fn not in ch and old["exit_code_by_key"].get(name) in _CAUGHT]
+            if caught:
+                code = caught[0]
                 carried[_CAUGHT[code]] = carried.get(_CAUGHT[code], 0) + 1
-            elif fn not in changed and name in keep:
+            elif fn not in changed[0] and name in keep:
                 pass  # a survivor whose harmlessness is in its diff, which did not change
             else:
                 run.append(name)
@@ -841,7 +864,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only-unexplained", action="store_true",
                     help="with --rerun-survivors: run again only the survivors no EXPLAINED "
                          "entry accounts for (the explained ones are kept as they were)")
-    ap.add_argument("--resume", type=Path, metavar="WORK",
+    ap.add_argument("--resume", type=Path, nargs="+", metavar="WORK",
                     help="finish an earlier run of one --module cut short by --timeout: WORK "
                          "is its scratch copy (<out>/work/<module>); runs the mutants it did "
                          "not check or that survived, and all of any function changed since")

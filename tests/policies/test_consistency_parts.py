@@ -19,16 +19,21 @@ from policies.consistency import (
     CROSS_FIT_EXACT_MAX,
     KEPT_INLIER,
     REJECTED,
+    FilterOptions,
     FilterResult,
     OneClassModel,
     Scaler,
     _cross_fit_approx,
     _fit_predict,
     _rotations,
+    consistency_filter,
     cross_fit,
+    fit_one_class,
     precision_recall,
     sparse_states,
 )
+from policies.representation import canonical_states
+from policies.synthetic import make_demos
 
 # ----------------------------------------------------------------------------- the scaler
 
@@ -244,6 +249,36 @@ def test_precision_and_recall_at_one(rejected: list[int], bad: list[int],
                                      expected: tuple[float, float]) -> None:
     got = precision_recall(np.array(rejected, bool), np.array(bad, bool))
     assert got == pytest.approx(expected)
+
+
+# ---------------------------------------------------------------------- the residual rounds
+
+
+@pytest.fixture(scope="module")
+def small() -> tuple[np.ndarray, np.ndarray]:
+    d, _ = make_demos(60, 0.1, seed=4)
+    return d.states, d.actions
+
+
+def test_the_residual_rounds_count_the_rejected_and_stop_once_settled(small) -> None:
+    """rejected_per_round (the training report) is the number rejected after each refit; the
+    rounds stop when a refit rejects the same demonstrations, not at the cap."""
+    res = consistency_filter(*small, FilterOptions(iterations=6))
+    assert res.scores is not None and res.cutoff is not None
+    assert all(type(k) is int for k in res.rounds)
+    assert res.rounds[-1] == int(np.sum(res.scores > res.cutoff)) > 0
+    assert 2 <= len(res.rounds) < 6  # settles in a few rounds on this set
+    assert res.rounds[-1] == res.rounds[-2]  # the last refit changed nothing: it stopped
+
+
+def test_the_residual_filters_state_model_is_drawn_from_the_seed(small) -> None:
+    """g_S's γ search (in the report) is as reproducible as the rest: one seed, one search."""
+    a, b = (consistency_filter(*small, FilterOptions(seed=5)) for _ in range(2))
+    assert a.model_s.search == b.model_s.search and a.model_s.gamma == b.model_s.gamma
+    # and the seed is the option's: g_S fitted on the canonical states with seed 5, not 0
+    s, _ = canonical_states(small[0])
+    assert a.model_s.search == fit_one_class(s, 0.05, seed=5).search
+    assert a.model_s.search != fit_one_class(s, 0.05, seed=0).search  # the seed shows here
 
 
 # ------------------------------------------------------------------------- the report summary
