@@ -51,6 +51,22 @@ async def test_a_hung_call_is_the_timeout_of_whatever_bounds_it(
                             f"{device} and its driver")
 
 
+async def _approach_with_a_held_arm_stop(rig: Rig, sup: Supervisor) -> asyncio.Event:  # noqa: F811
+    """The cell on its way down to the lettuce, the arm's stop answering only once the
+    returned event is set (the caller sets it, also when a check fails)."""
+    release = asyncio.Event()
+
+    async def held_stop() -> None:
+        rig.arm.stops += 1
+        await release.wait()
+
+    rig.arm.stop = held_stop  # type: ignore[method-assign]
+    rig.gate.hang["move"] = 2
+    await sup.start(cycles=1)
+    await aio.wait_for(rig.gate.entered.wait(), 5)
+    return release
+
+
 async def test_a_halt_gives_a_hung_stop_the_stop_deadline_not_the_devices(
         rig: Rig, sup: Supervisor) -> None:  # noqa: F811
     """A device whose stop never answers must not hold the cell out of abort for its whole
@@ -58,17 +74,8 @@ async def test_a_halt_gives_a_hung_stop_the_stop_deadline_not_the_devices(
     logs the failure."""
     stop_deadline = sup.settings.supervisor.stop_deadline
     assert stop_deadline < sup.deadlines["arm"]
-    never = asyncio.Event()
     hand_stops = rig.hand.stops
-
-    async def hung_stop() -> None:
-        rig.arm.stops += 1
-        await never.wait()
-
-    rig.arm.stop = hung_stop  # type: ignore[method-assign]
-    rig.gate.hang["move"] = 2
-    await sup.start(cycles=1)
-    await aio.wait_for(rig.gate.entered.wait(), 5)
+    never = await _approach_with_a_held_arm_stop(rig, sup)
     abort = asyncio.create_task(sup.abort())
     try:
         for _ in range(20):
@@ -86,16 +93,7 @@ async def test_faults_arriving_while_the_first_halts_make_one_fault(
         rig: Rig, sup: Supervisor) -> None:  # noqa: F811
     """A device lost while the cell is already halting for another fault (the arm's stop still
     on its way) is not a second halt: one stop per device, the first fault's reason kept."""
-    release = asyncio.Event()
-
-    async def slow_stop() -> None:
-        rig.arm.stops += 1
-        await release.wait()
-
-    rig.arm.stop = slow_stop  # type: ignore[method-assign]
-    rig.gate.hang["move"] = 2
-    await sup.start(cycles=1)
-    await aio.wait_for(rig.gate.entered.wait(), 5)
+    release = await _approach_with_a_held_arm_stop(rig, sup)
     try:
         rig.presence.set("camera", False)  # the first fault: halting, the arm's stop pending
         for _ in range(20):
