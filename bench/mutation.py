@@ -88,7 +88,10 @@ MODULES: dict[str, Module] = {
                            "tests/policies/test_consistency_defaults.py",
                            "tests/policies/test_consistency_parts.py",
                            # the scalers and the approximate cross-fit are exercised there
-                           "tests/policies/test_scale.py")),
+                           "tests/policies/test_scale.py"),
+                          # the stats run leaves BLAS/OpenMP and joblib threads behind: a fork
+                          # of it deadlocked (a futex, 0 CPU, until mutmut's 6 min timeout)
+                          forkserver=True),
     # grouped cross-validation folds and the grouped subsample
     "folds": Module(("policies/svr.py",),
                     ("tests/policies/test_svr.py", "tests/policies/test_folds.py"),
@@ -439,6 +442,9 @@ def scratch(work: Path, mod: Module) -> Path:
         "pytest_add_cli_args": ["-p", "no:cacheprovider", "-o", "addopts="],
         "use_setproctitle": False,
         "process_isolation": "forkserver" if mod.forkserver else "fork",
+        # a mutant whose tests take 5× their clean time hangs: caught (mutmut's default, 15×,
+        # let a deadlocked fork hold the run for 6 min)
+        "timeout_multiplier": 5.0,
     }
     with (work / "pyproject.toml").open("a") as fh:
         fh.write("\n[tool.mutmut]\n")
@@ -474,7 +480,10 @@ def pytest_collection_modifyitems(items):
 
 def _mutmut(work: Path, *args: str, log: Path | None = None, timeout: float | None = None
             ) -> str:
-    env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1", "NO_COLOR": "1"}
+    # one BLAS/OpenMP thread: a mutant's tests run one at a time on a shared machine, and a
+    # fork never inherits a thread pool's held lock
+    env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1", "NO_COLOR": "1",
+           "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "mutmut", *args]
     if log is None:
         return subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True,
