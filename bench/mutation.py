@@ -309,6 +309,11 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
      "of exactly 1e-12"),
     ("consistency", "Scaler.fit", r"np\.where\(sd >= 1e-12 \* np\.maximum",
      "equivalent but at one value: a spread of exactly 1e-12 of the column's size"),
+    ("consistency", "cross_fit", r"outs = Parallel\(",
+     "harmless: how many workers, threads or processes, compute the per-output fits: the "
+     "same deterministic libsvm fits, the same predictions"),
+    ("consistency", "cross_fit", r"zip\(jobs, outs, (strict=(None|False))?\)",
+     "equivalent: joblib returns one prediction per job, so zip's strictness never acts"),
     ("consistency", "residual_filter", r"^\+\s+(score|z|scale) = None$",
      "equivalent: overwritten in the first round, and FilterOptions requires one at least "
      "(iterations >= 1)"),
