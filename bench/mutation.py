@@ -334,6 +334,11 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
     ("consistency", "Scaler.fit", r"np\.maximum\(2\.0, np\.abs\(mean\)\)",
      "harmless: a floor of 1e-12 or 2e-12 of a column's size: both far above float rounding "
      "(2e-16 of it) and far below any spread a sensor or a teacher makes"),
+    ("consistency", "Scaler.fit_robust", r"tiny = 1e-12 \* np\.maximum\(2\.0, np\.abs\(med\)\)",
+     "harmless: a floor of 1e-12 or 2e-12 of a column's size: both far above float rounding "
+     "(2e-16 of it) and far below any spread a sensor or a teacher makes"),
+    ("consistency", "Scaler.fit_robust", r"np\.where\(mad >= tiny|np\.where\(sd >= tiny",
+     "equivalent but at one value: a spread of exactly 1e-12 of the column's size"),
     ("consistency", "Scaler.inverse", r"np\.asarray\(z, (dtype=None)?\)",
      "equivalent: the product with the float scale is float whatever z's dtype"),
     ("consistency", "FilterResult.summary", r"^\+\s+(strict=(None|False))?\)\)\}\)$",

@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from scipy.spatial.distance import cdist
+from scipy.stats import median_abs_deviation
 from sklearn.compose import TransformedTargetRegressor
 from sklearn.model_selection import KFold
 from sklearn.preprocessing import StandardScaler
@@ -67,6 +68,36 @@ def test_a_column_constant_but_for_float_rounding_is_not_blown_up() -> None:
     sc = Scaler.fit(x)
     assert sc.scale[0] == 1.0
     assert np.max(np.abs(sc.transform(x)[:, 0])) < 1e-9
+
+
+def test_the_robust_scaler_is_the_median_and_the_normal_mad() -> None:
+    """fit_robust against scipy's median_abs_deviation(scale="normal") (1.4826·MAD, σ for
+    normal data): the states' outliers do not inflate the scale they are judged in."""
+    rng = np.random.default_rng(2)
+    x = rng.normal([3.0, -40.0, 250.0], [0.5, 2.0, 80.0], (50, 3))
+    x[:4, 1] = 1e4  # outliers: σ balloons, the MAD does not
+    sc = Scaler.fit_robust(x)
+    np.testing.assert_allclose(sc.mean, np.median(x, axis=0), rtol=1e-12)
+    # scipy's normal constant is 1/Φ⁻¹(3/4) = 1.482602…, the module's 1.4826
+    np.testing.assert_allclose(sc.scale, median_abs_deviation(x, axis=0, scale="normal"),
+                               rtol=1e-5)
+
+
+def test_the_robust_scaler_falls_back_to_sigma_then_to_one() -> None:
+    """A column with no spread around its median (MAD 0) but a few other values is scaled by
+    its own σ; a constant one, or one constant but for float rounding at 1e6, by 1."""
+    ulp = float(np.spacing(1e6))
+    x = np.column_stack([
+        [0.0] * 7 + [1.0, 5.0],  # MAD 0, σ > 0
+        np.full(9, 7.0),  # constant
+        1e6 + ulp * np.array([0, 1, 0, 1, 1, 0, 1, 0, 1]),  # constant but for rounding
+        np.arange(9.0),  # an ordinary column beside them, σ far from the others'
+    ])
+    sc = Scaler.fit_robust(x)
+    assert sc.scale[0] == pytest.approx(float(np.std(x[:, 0])), rel=1e-12)
+    assert sc.scale[1] == 1.0 and sc.scale[2] == 1.0
+    assert sc.scale[3] == pytest.approx(median_abs_deviation(x[:, 3], scale="normal"),
+                                        rel=1e-5)
 
 
 # ------------------------------------------------------------------------------ the cross-fit
