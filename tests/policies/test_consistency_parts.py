@@ -338,3 +338,26 @@ def test_the_summary_counts_a_decision_of_exactly_zero_as_the_filter_does() -> N
 def test_the_summary_of_no_demonstrations_estimates_no_contamination() -> None:
     s = _result([], []).summary()
     assert (s["n_kept"], s["n_rejected"], s["estimated_contamination"]) == (0, 0, 0.0)
+
+
+# ------------------------------------------------------------------- the one-class subsamples
+
+
+def test_the_one_class_svm_searches_and_fits_seeded_subsamples_at_scale(monkeypatch) -> None:
+    """Above SEARCH_MAX_ROWS the γ search sees a seeded random subsample of that many rows,
+    above FIT_MAX_ROWS the fit one of that many (limits lowered so a test can cross them)."""
+    from sklearn.svm import OneClassSVM
+
+    monkeypatch.setattr(pc, "SEARCH_MAX_ROWS", 40)
+    monkeypatch.setattr(pc, "FIT_MAX_ROWS", 60)
+    x = np.random.default_rng(7).normal(0, 1, (100, 3))
+    m = fit_one_class(x, 0.1, seed=3)
+    assert all(r["heldout_outliers"] == pytest.approx(r["heldout_share"] * 40)
+               for r in m.search)
+    assert any(r["heldout_outliers"] for r in m.search)
+    z = m.scaler.transform(x)
+    rng = np.random.default_rng(3)
+    rng.choice(100, 40, False)  # the search's draw comes first
+    ref = OneClassSVM(kernel="rbf", gamma=m.gamma, nu=0.1).fit(z[rng.choice(100, 60, False)])
+    np.testing.assert_allclose(m.support_vectors, ref.support_vectors_)
+    np.testing.assert_allclose(m.dual_coef, ref.dual_coef_[0])
