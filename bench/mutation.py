@@ -869,6 +869,19 @@ def write_report(out: Path, results: list[ModuleResult]) -> None:
     (out / "mutation.md").write_text("\n".join(lines) + "\n")
 
 
+def _carried_survivors(carry: Path | None, module: str) -> dict[str, dict[str, str]]:
+    """--carry: an earlier report's survivors of ``module`` that change only wording or
+    logging, or that a reason explains (by the current rules), by mutant name."""
+    if carry is None:
+        return {}
+    for m in json.loads(carry.read_text())["modules"]:
+        if m["module"] == module:
+            prev = ModuleResult.from_dict(m)
+            return {sv["mutant"]: sv for sv in prev.survivors
+                    if sv["kind"] in HARMLESS_KINDS or sv["why"]}
+    return {}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--module", action="append", choices=sorted(MODULES),
@@ -939,12 +952,17 @@ def main(argv: list[str] | None = None) -> int:
         n = a.module[0]
         mod = MODULES[n]
         carried: dict[str, int] = {}
+        kept = _carried_survivors(a.carry, n)
         if a.resume:
-            todo, carried = resume_plan(mod, a.resume)
+            todo, carried = resume_plan(mod, a.resume, frozenset(kept))
+            kept = {k: v for k, v in kept.items() if k not in todo}
             mod = Module(mod.files, mod.tests, tuple(todo), mod.forkserver)
         r = collect(n, mod, a.collect)
         for k, v in carried.items():
             r.counts[k] = r.counts.get(k, 0) + v
+        for sv in kept.values():
+            r.counts[sv["status"]] = r.counts.get(sv["status"], 0) + 1
+            r.survivors.append(sv)
         if not a.no_declarations:
             run_declarations(n, MODULES[n], r, a.out, timeout=900)
         results.append(r)
@@ -958,13 +976,7 @@ def main(argv: list[str] | None = None) -> int:
         mod = MODULES[n]
         # --carry: an earlier report's survivors that change only wording or logging, or
         # that a reason explains, stay survivors while their function is unchanged
-        kept: dict[str, dict[str, str]] = {}
-        if a.carry:
-            for m in json.loads(a.carry.read_text())["modules"]:
-                if m["module"] == n:
-                    prev = ModuleResult.from_dict(m)
-                    kept = {sv["mutant"]: sv for sv in prev.survivors
-                            if sv["kind"] in HARMLESS_KINDS or sv["why"]}
+        kept = _carried_survivors(a.carry, n)
         todo, carried = resume_plan(mod, a.resume, frozenset(kept))
         kept = {k: v for k, v in kept.items() if k not in todo}
         print(f"[mutation] {n}: {sum(carried.values())} caught before and unchanged, "
