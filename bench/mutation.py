@@ -78,7 +78,7 @@ MODULES: dict[str, Module] = {
     "supervisor": Module(
         ("cellctl/supervisor/runner.py",),
         ("tests/cellctl/test_supervisor.py", "tests/cellctl/test_supervisor_safety.py",
-         "tests/cellctl/test_supervisor_races.py"),
+         "tests/cellctl/test_supervisor_races.py", "tests/cellctl/test_supervisor_halt.py"),
         names=tuple(f"cellctl.supervisor.runner.xǁSupervisorǁ{f}__mutmut_*" for f in (
             "start", "stop", "abort", "reset", "_fault", "_record_fault", "_device_changed",
             "_halt_motion", "_second_line_stop", "_bounded"))),
@@ -86,8 +86,12 @@ MODULES: dict[str, Module] = {
     "consistency": Module(("policies/consistency.py",),
                           ("tests/policies/test_consistency.py",
                            "tests/policies/test_consistency_defaults.py",
+                           "tests/policies/test_consistency_parts.py",
                            # the scalers and the approximate cross-fit are exercised there
-                           "tests/policies/test_scale.py")),
+                           "tests/policies/test_scale.py"),
+                          # the stats run leaves BLAS/OpenMP and joblib threads behind: a fork
+                          # of it deadlocked (a futex, 0 CPU, until mutmut's 6 min timeout)
+                          forkserver=True),
     # grouped cross-validation folds and the grouped subsample
     "folds": Module(("policies/svr.py",),
                     ("tests/policies/test_svr.py", "tests/policies/test_folds.py"),
@@ -303,6 +307,64 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
     ("consistency", "cross_fit", r">= CROSS_FIT_EXACT_MAX|sd >= 1e-12",
      "equivalent but at one value: exactly 2,500 training rows (either solver then), a spread "
      "of exactly 1e-12"),
+    ("consistency", "Scaler.fit", r"np\.where\(sd >= 1e-12 \* np\.maximum",
+     "equivalent but at one value: a spread of exactly 1e-12 of the column's size"),
+    ("consistency", "cross_fit", r"outs = Parallel\(",
+     "harmless: how many workers, threads or processes, compute the per-output fits: the "
+     "same deterministic libsvm fits, the same predictions"),
+    ("consistency", "cross_fit", r"zip\(jobs, outs, (strict=(None|False))?\)",
+     "equivalent: joblib returns one prediction per job, so zip's strictness never acts"),
+    ("consistency", "residual_filter", r"^\+\s+(score|z|scale) = None$",
+     "equivalent: overwritten in the first round, and FilterOptions requires one at least "
+     "(iterations >= 1)"),
+    ("consistency", "residual_filter",
+     r"cross_fit\(x, rel, keep, opt\.n_folds, opt\.seed, opt\.residual_c, gamma, (None)?\)",
+     "equivalent: residual_filter's own n_jobs is None by default, as passed either way "
+     "(cross_fit takes None as every core)"),
+    ("consistency", "residual_filter",
+     r"np\.median\(comp\[keep\], (axis=None)?\)|comp\[keep\] \+ med|z = \(comp \+ med\)",
+     "harmless: the ε-SVR fits a conditional median, so the out-of-fold residuals' medians "
+     "sit within 0.1 robust σ of 0 in every component (measured on the planted "
+     "400-demonstration set); subtracting, adding or pooling them moves a z by under 0.1 "
+     "against a cutoff of 3"),
+    ("consistency", "residual_filter", r"new = score < opt\.cutoff|d_out = score >= opt\.cutoff",
+     "equivalent but at one value: a score of exactly the cutoff"),
+    ("consistency", "residual_filter", r"\(g_s <= 0\)|elif g_s\[i\] <= 0:",
+     "equivalent but at one value: a sparse-state score of exactly 0"),
+    ("consistency", "Scaler.fit", r"np\.maximum\(2\.0, np\.abs\(mean\)\)",
+     "harmless: a floor of 1e-12 or 2e-12 of a column's size: both far above float rounding "
+     "(2e-16 of it) and far below any spread a sensor or a teacher makes"),
+    ("consistency", "Scaler.fit_robust", r"tiny = 1e-12 \* np\.maximum\(2\.0, np\.abs\(med\)\)",
+     "harmless: a floor of 1e-12 or 2e-12 of a column's size: both far above float rounding "
+     "(2e-16 of it) and far below any spread a sensor or a teacher makes"),
+    ("consistency", "Scaler.fit_robust", r"np\.where\(mad >= tiny|np\.where\(sd >= tiny",
+     "equivalent but at one value: a spread of exactly 1e-12 of the column's size"),
+    ("consistency", "fit_one_class", r"rng\.choice\(len\(z\), (SEARCH|FIT)_MAX_ROWS, None\)",
+     "equivalent: None is as false as False for numpy's choice (no replacement)"),
+    ("consistency", "fit_one_class", r"seed: int = 1\)",
+     "harmless: a default seed of 0 or 1; the filter always passes its option's seed"),
+    ("consistency", "fit_one_class", r"len\(z\) < (SEARCH|FIT)_MAX_ROWS",
+     "equivalent but at one value: exactly that many rows, drawn all (in another order)"),
+    ("consistency", "Scaler.inverse", r"np\.asarray\(z, (dtype=None)?\)",
+     "equivalent: the product with the float scale is float whatever z's dtype"),
+    ("consistency", "FilterResult.summary", r"^\+\s+(strict=(None|False))?\)\)\}\)$",
+     "equivalent: the robust scale has one entry per component by construction (z's "
+     "columns), so zip's strictness never acts"),
+    ("consistency", "_cross_fit_approx", r"0\.1, CROSS_FIT_LANDMARKS, 40, \)$",
+     "harmless: the landmark draw stays seeded (fit_approx's default, 0), so the filter stays "
+     "deterministic; only the option's seed no longer moves the landmarks (the folds it does)"),
+    ("consistency", "_cross_fit_approx", r"0\.1, CROSS_FIT_LANDMARKS, 41, seed\)$",
+     "harmless: one more iteration of the ADMM solver's 40, towards the same optimum"),
+    ("consistency", "cross_fit", r"np\.where\(sd > 1e-12, sd, 2\.0\)",
+     "equivalent: a column with sd ≤ 1e-12 standardises to a spread ≤ 1e-12 in either unit, "
+     "which _fit_predict fits as a constant: its prediction is the column's mean (± 1e-12)"),
+    ("consistency", "_fit_predict",
+     r"if \(len\(y_tr\)\) or True else 0\.0|if len\(y_tr\) else 1\.0",
+     "unreachable: np.ptp of an empty target raises before the branch, so the fallback for "
+     "no training rows never runs"),
+    ("consistency", "_rotations", r"det\[det == 0\] = (None|2\.0)|det\[det == 1\] = 1\.0",
+     "equivalent: u and vt are orthogonal, so det(u vt) is ±1 and its sign never 0: the guard "
+     "never acts (a 1 set to 1 changes nothing)"),
     ("artifact", "write_model", r"^\+\s+old = \"\"$",
      "equivalent: the exception is raised again right after, so nothing reads it"),
     ("bridge", "Bridge._watch_stall", r"if self\._run is not run:",
@@ -396,17 +458,48 @@ def scratch(work: Path, mod: Module) -> Path:
         "pytest_add_cli_args": ["-p", "no:cacheprovider", "-o", "addopts="],
         "use_setproctitle": False,
         "process_isolation": "forkserver" if mod.forkserver else "fork",
+        # a mutant whose tests take 5× their clean time hangs: caught (mutmut's default, 15×,
+        # let a deadlocked fork hold the run for 6 min)
+        "timeout_multiplier": 5.0,
     }
     with (work / "pyproject.toml").open("a") as fh:
         fh.write("\n[tool.mutmut]\n")
         for k, v in conf.items():
             fh.write(f"{k} = {json.dumps(v)}\n")
+    conftest = work / "tests" / "conftest.py"
+    text = conftest.read_text() if conftest.exists() else ""
+    if "def pytest_collection_modifyitems" not in text:
+        conftest.write_text(text + _FASTEST_FIRST)
     return work
+
+
+# mutmut hands a mutant's tests to pytest as a set (in no order) with -x: the first failure
+# ends the run, so the fastest tests go first, by the durations mutmut's stats run recorded
+# (its state is in the forked worker). A killed mutant then costs its cheapest killing test,
+# not on average half of every test that reaches it.
+_FASTEST_FIRST = """
+
+import pytest as _pytest  # noqa: E402  (added by bench.mutation to its scratch copy)
+
+
+@_pytest.hookimpl(trylast=True)
+def pytest_collection_modifyitems(items):
+    try:
+        from mutmut.state import state
+    except ImportError:
+        return
+    took = state().duration_by_test
+    if took:
+        items.sort(key=lambda item: took.get(item.nodeid, 0.0))
+"""
 
 
 def _mutmut(work: Path, *args: str, log: Path | None = None, timeout: float | None = None
             ) -> str:
-    env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1", "NO_COLOR": "1"}
+    # one BLAS/OpenMP thread: a mutant's tests run one at a time on a shared machine, and a
+    # fork never inherits a thread pool's held lock
+    env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1", "NO_COLOR": "1",
+           "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "mutmut", *args]
     if log is None:
         return subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True,
@@ -566,10 +659,20 @@ class ModuleResult:
 
 def run_mutmut(name: str, mod: Module, out: Path, jobs: int, timeout: float) -> ModuleResult:
     work = scratch(out / "work" / name, mod)
-    res = ModuleResult(name)
     t0 = time.monotonic()
-    res.partial = _mutmut(work, "run", "--max-children", str(jobs), *mod.names,
-                          log=out / f"{name}.mutmut.log", timeout=timeout) == "timeout"
+    partial = _mutmut(work, "run", "--max-children", str(jobs), *mod.names,
+                      log=out / f"{name}.mutmut.log", timeout=timeout) == "timeout"
+    res = collect(name, mod, work)
+    res.partial = res.partial or partial
+    res.seconds = time.monotonic() - t0
+    return res
+
+
+def collect(name: str, mod: Module, work: Path) -> ModuleResult:
+    """The result of a mutmut run in the scratch copy ``work`` (finished or stopped): its
+    statuses and every survivor's diff; partial when some of ``mod``'s mutants are not
+    checked."""
+    res = ModuleResult(name)
     listing = _mutmut(work, "results", "--all", "true", timeout=600)
     globs = mod.names
     import fnmatch
@@ -592,7 +695,7 @@ def run_mutmut(name: str, mod: Module, out: Path, jobs: int, timeout: float) -> 
             res.survivors.append({"mutant": mutant, "status": status, "function": fn,
                                   "kind": kind, "why": _explain(name, fn, diff),
                                   "diff": diff.strip()})
-    res.seconds = time.monotonic() - t0
+    res.partial = res.counts.get("not checked", 0) > 0
     return res
 
 
@@ -601,42 +704,52 @@ _CAUGHT = {1: "killed", 3: "killed", -24: "timeout", 24: "timeout", 36: "timeout
            152: "timeout", 255: "timeout"}
 
 
-def resume_plan(mod: Module, old_work: Path) -> tuple[list[str], dict[str, int]]:
-    """What to run to finish an earlier, cut-short run of ``mod`` whose scratch copy is
-    ``old_work``: the mutants it did not check, the ones that survived (tests were added
-    since), and every mutant of a function whose code changed since (mutmut's own per-function
-    hashes decide). Returns (names to run, statuses carried over from the earlier run)."""
+def resume_plan(mod: Module, old_works: Path | list[Path], keep: frozenset[str] = frozenset()
+                ) -> tuple[list[str], dict[str, int]]:
+    """What to run to finish earlier, cut-short runs of ``mod`` whose scratch copies are
+    ``old_works`` (a resume's own copy, then the run it resumed, and so on): the mutants none
+    of them caught, the ones that survived (tests were added since) unless named in ``keep``,
+    and every mutant of a function whose code changed since (mutmut's own per-function hashes
+    decide). Returns (names to run, statuses carried over from the earlier runs)."""
     import fnmatch
 
     from mutmut.mutation.file_mutation import mutate_file_contents
     from mutmut.utils.format_utils import get_mutant_name, mangled_name_from_mutant_name
 
+    works = [old_works] if isinstance(old_works, Path) else list(old_works)
     run: list[str] = []
     carried: dict[str, int] = {}
     for f in mod.files:
-        meta_path = old_work / "mutants" / (f + ".meta")
-        try:
-            old = json.loads(meta_path.read_text())
-        except (OSError, ValueError) as err:
-            raise SystemExit(f"bench.mutation: --resume: cannot read {meta_path} ({err}); "
-                             "give the scratch copy (<out>/work/<module>) of an earlier run of "
-                             "this module") from err
+        olds = []
+        for old_work in works:
+            meta_path = old_work / "mutants" / (f + ".meta")
+            try:
+                olds.append(json.loads(meta_path.read_text()))
+            except (OSError, ValueError) as err:
+                raise SystemExit(f"bench.mutation: --resume: cannot read {meta_path} ({err}); "
+                                 "give the scratch copy (<out>/work/<module>) of an earlier "
+                                 "run of this module") from err
         here = Path.cwd()
-        os.chdir(old_work)  # mutmut reads its config (what not to mutate) from the cwd
+        os.chdir(works[0])  # mutmut reads its config (what not to mutate) from the cwd
         try:
             now = mutate_file_contents(f, (ROOT / f).read_text())
         finally:
             os.chdir(here)
-        old_hash, codes = old["hash_by_function_name"], old["exit_code_by_key"]
-        changed = {fn for fn, h in now.hash_by_function_name.items() if old_hash.get(fn) != h}
+        changed = [{fn for fn, h in now.hash_by_function_name.items()
+                    if old["hash_by_function_name"].get(fn) != h} for old in olds]
         for short in now.mutant_names:
             name = get_mutant_name(Path(f), short)
             if mod.names and not any(fnmatch.fnmatch(name, g) for g in mod.names):
                 continue
             fn = mangled_name_from_mutant_name(name).rpartition(".")[2]
-            code = codes.get(name)
-            if fn not in changed and code in _CAUGHT:
+            caught = [old["exit_code_by_key"].get(name) for old, ch in zip(olds, changed,
+                                                                            strict=True)
+                      if fn not in ch and old["exit_code_by_key"].get(name) in _CAUGHT]
+            if caught:
+                code = caught[0]
                 carried[_CAUGHT[code]] = carried.get(_CAUGHT[code], 0) + 1
+            elif fn not in changed[0] and name in keep:
+                pass  # a survivor whose harmlessness is in its diff, which did not change
             else:
                 run.append(name)
     return run, carried
@@ -756,6 +869,19 @@ def write_report(out: Path, results: list[ModuleResult]) -> None:
     (out / "mutation.md").write_text("\n".join(lines) + "\n")
 
 
+def _carried_survivors(carry: Path | None, module: str) -> dict[str, dict[str, str]]:
+    """--carry: an earlier report's survivors of ``module`` that change only wording or
+    logging, or that a reason explains (by the current rules), by mutant name."""
+    if carry is None:
+        return {}
+    for m in json.loads(carry.read_text())["modules"]:
+        if m["module"] == module:
+            prev = ModuleResult.from_dict(m)
+            return {sv["mutant"]: sv for sv in prev.survivors
+                    if sv["kind"] in HARMLESS_KINDS or sv["why"]}
+    return {}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--module", action="append", choices=sorted(MODULES),
@@ -776,10 +902,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only-unexplained", action="store_true",
                     help="with --rerun-survivors: run again only the survivors no EXPLAINED "
                          "entry accounts for (the explained ones are kept as they were)")
-    ap.add_argument("--resume", type=Path, metavar="WORK",
+    ap.add_argument("--resume", type=Path, nargs="+", metavar="WORK",
                     help="finish an earlier run of one --module cut short by --timeout: WORK "
                          "is its scratch copy (<out>/work/<module>); runs the mutants it did "
                          "not check or that survived, and all of any function changed since")
+    ap.add_argument("--functions", metavar="F,G",
+                    help="with one --module: mutate only these functions (methods by name: "
+                         "_bounded, or Class.method) instead of its whole list")
+    ap.add_argument("--collect", type=Path, metavar="WORK",
+                    help="with one --module: write the report of a mutmut run stopped by hand "
+                         "from its scratch copy WORK, running nothing (with --resume OLD: the "
+                         "run was that resume, OLD's caught mutants are carried)")
+    ap.add_argument("--carry", type=Path, metavar="JSON",
+                    help="with --resume: an earlier report whose survivors that change only "
+                         "wording or logging, or that a reason explains, are carried over "
+                         "unrun while their function is unchanged")
     ap.add_argument("--merge", type=Path, nargs="+", metavar="JSON",
                     help="write the report from earlier runs' mutation.json files (survivors "
                          "classified again), running nothing")
@@ -801,18 +938,57 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     a.out.mkdir(parents=True, exist_ok=True)
     results = []
+    if a.functions:
+        if not a.module or len(a.module) != 1:
+            raise SystemExit("bench.mutation: --functions needs exactly one --module")
+        mod = MODULES[a.module[0]]
+        globs = tuple(g for f in a.functions.split(",") if f.strip() for g in (
+            f"*.xǁ{f.strip().replace('.', 'ǁ')}__mutmut_*", f"*ǁ{f.strip()}__mutmut_*",
+            f"*.x_{f.strip()}__mutmut_*"))
+        MODULES[a.module[0]] = Module(mod.files, mod.tests, globs, mod.forkserver)
+    if a.collect:
+        if not a.module or len(a.module) != 1:
+            raise SystemExit("bench.mutation: --collect needs exactly one --module")
+        n = a.module[0]
+        mod = MODULES[n]
+        carried: dict[str, int] = {}
+        kept = _carried_survivors(a.carry, n)
+        if a.resume:
+            todo, carried = resume_plan(mod, a.resume, frozenset(kept))
+            kept = {k: v for k, v in kept.items() if k not in todo}
+            mod = Module(mod.files, mod.tests, tuple(todo), mod.forkserver)
+        r = collect(n, mod, a.collect)
+        for k, v in carried.items():
+            r.counts[k] = r.counts.get(k, 0) + v
+        for sv in kept.values():
+            r.counts[sv["status"]] = r.counts.get(sv["status"], 0) + 1
+            r.survivors.append(sv)
+        if not a.no_declarations:
+            run_declarations(n, MODULES[n], r, a.out, timeout=900)
+        results.append(r)
+        write_report(a.out, results)
+        print(f"[mutation] report: {a.out / 'mutation.md'}")
+        return 0
     if a.resume:
         if not a.module or len(a.module) != 1:
             raise SystemExit("bench.mutation: --resume needs exactly one --module")
         n = a.module[0]
         mod = MODULES[n]
-        todo, carried = resume_plan(mod, a.resume)
+        # --carry: an earlier report's survivors that change only wording or logging, or
+        # that a reason explains, stay survivors while their function is unchanged
+        kept = _carried_survivors(a.carry, n)
+        todo, carried = resume_plan(mod, a.resume, frozenset(kept))
+        kept = {k: v for k, v in kept.items() if k not in todo}
         print(f"[mutation] {n}: {sum(carried.values())} caught before and unchanged, "
-              f"{len(todo)} to run", flush=True)
+              f"{len(kept)} harmless or explained survivors carried, {len(todo)} to run",
+              flush=True)
         r = run_mutmut(n, Module(mod.files, mod.tests, tuple(todo), mod.forkserver),
                        a.out, a.jobs, a.timeout) if todo else ModuleResult(n)
         for k, v in carried.items():
             r.counts[k] = r.counts.get(k, 0) + v
+        for sv in kept.values():
+            r.counts[sv["status"]] = r.counts.get(sv["status"], 0) + 1
+            r.survivors.append(sv)
         if not a.no_declarations:
             run_declarations(n, mod, r, a.out, timeout=900)
         results.append(r)
