@@ -882,6 +882,23 @@ def _carried_survivors(carry: Path | None, module: str) -> dict[str, dict[str, s
     return {}
 
 
+
+def defined_functions(files: tuple[str, ...] | list[str]) -> set[str]:
+    """Names ``--functions`` accepts for these files: ``f``, ``method`` and ``Class.method``."""
+    import ast
+
+    names: set[str] = set()
+    for rel in files:
+        tree = ast.parse((ROOT / rel).read_text(encoding="utf-8"))
+        for node in tree.body:
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                names.add(node.name)
+            elif isinstance(node, ast.ClassDef):
+                for m in node.body:
+                    if isinstance(m, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                        names.update((m.name, f"{node.name}.{m.name}"))  # methods by name too
+    return names
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--module", action="append", choices=sorted(MODULES),
@@ -942,6 +959,12 @@ def main(argv: list[str] | None = None) -> int:
         if not a.module or len(a.module) != 1:
             raise SystemExit("bench.mutation: --functions needs exactly one --module")
         mod = MODULES[a.module[0]]
+        unknown = sorted(set(f.strip() for f in a.functions.split(",") if f.strip())
+                         - defined_functions(mod.files))
+        if unknown:
+            # a glob that matches no mutant would report a clean 0 % over the declarations
+            raise SystemExit(f"bench.mutation: {a.module[0]} defines no function "
+                             f"{', '.join(unknown)}; see its files: {', '.join(mod.files)}")
         globs = tuple(g for f in a.functions.split(",") if f.strip() for g in (
             f"*.xǁ{f.strip().replace('.', 'ǁ')}__mutmut_*", f"*ǁ{f.strip()}__mutmut_*",
             f"*.x_{f.strip()}__mutmut_*"))
