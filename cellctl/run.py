@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import copy
 import json
 import time
 from dataclasses import dataclass, field
@@ -79,14 +80,16 @@ class EmbeddedOptions:
 #: after it is sent (the ReFlex hand node: 40–130 ms, drivers/base.py) and a closing finger
 #: slows at 10 rad/s² (swept, not anchored: docs/experiment.md). The bridge plans its stops with
 #: that latency and stops a finger predicted past the ceiling on its own while another has yet
-#: to touch (drivers/reflex/bridge.py); [hand] in the overrides replaces these keys
+#: to touch (drivers/reflex/bridge.py); its threshold stop leads by 0.75 of the lag, so a
+#: finger settles on its threshold rather than 9 counts past it (median; hand.node.
+#: threshold_lead); [hand] in the overrides replaces these keys
 EMBEDDED_HAND: dict[str, Any] = {"command_lag_min": 0.05, "command_lag_max": 0.10,
-                                 "deceleration": 10.0}
+                                 "deceleration": 10.0, "node": {"threshold_lead": 0.75}}
 
 
 def embedded_config(opts: EmbeddedOptions) -> cfgmod.Config:
     data: dict[str, Any] = {"cell": {"cell_id": "sim1", "data_dir": str(opts.data_dir)},
-                            "hand": dict(EMBEDDED_HAND)}
+                            "hand": copy.deepcopy(EMBEDDED_HAND)}
     for k, v in opts.overrides.items():
         data[k] = {**data[k], **v} if isinstance(v, dict) and isinstance(data.get(k), dict) \
             else v

@@ -104,6 +104,28 @@ class BridgeConfig:
     # doubling at 20 mm). With the real ReFlex's 130 ms lag that caps the speed at ~0.44 rad/s;
     # a hand that obeys at once is not capped below ~1.3 rad/s
     max_travel: float = 0.1
+    # rad and s: after the touching fingers were held, a finger closing on whose flex has not
+    # advanced by progress_step for progress_time (beyond the stop latency, in which a
+    # command may still be landing) makes no more progress toward the head: blocked (stalled
+    # on a flank, a tip on the table) or at the end of its travel. The close then ends as a
+    # ceiling stop and the cell lifts with the fingers that pressed, as a whole-hand stop
+    # does (waiting for it ran closes to their 4 s timeout: a miss, 1–3 of 70 per Fig. 7 row
+    # and 2 of 400 in the late soak). 0.01 rad is ~1 mm at the fingertip, well above the
+    # encoder's step; a finger at the final speed 0.3 rad/s advances it in 33 ms
+    progress_step: float = 0.01
+    progress_time: float = 0.1
+    # share (0–1) of the hand's command lag the threshold stop leads by: a finger in its final
+    # approach stops when its significant pressure, rising as in its last sample, would meet
+    # its threshold by the time the stop has landed (this sample's age + share × command lag +
+    # the slow-down's v/2a), so it settles ON the threshold instead of past it. With the hand
+    # 50–100 ms late the pressure ran on 8.6 counts (median; 90th percentile 15.5, max 21)
+    # after the stop, the held grip passed 0.85 of the bruise limit in 6 of 28 closes that
+    # stopped under it, and the dose bruised them during the carry (97 % of the dose accrued
+    # while held). The command lag is the worst case: leading by all of it stops short by up
+    # to (lag range) × rise, a weaker grip. 0 (the default) = the paper's stop in the
+    # crossing sample only; cellctl run's embedded cell sets 0.75 (cellctl.run.EMBEDDED_HAND).
+    # A lead stop reports reason "threshold" in a sample before the crossing
+    threshold_lead: float = 0.0
     # raw counts: the bridge's own hard ceiling. A close asking for a higher one is refused,
     # not capped: the cell PC and the hand then disagree about the food's safety limit (a
     # misconfiguration or a forged command), and a person must settle which is right; capping
@@ -127,7 +149,7 @@ class BridgeConfig:
     def __post_init__(self) -> None:
         for name in ("contact_level", "saturation", "precurl_tolerance", "precurl_timeout",
                      "stall_timeout", "read_fail_limit", "max_sample_age", "rise_margin",
-                     "free_margin",
+                     "free_margin", "progress_time", "threshold_lead",
                      "max_ceiling", "command_lag", "deceleration", "max_travel"):
             v = getattr(self, name)
             if v is None and name in ("command_lag", "deceleration"):
@@ -137,11 +159,15 @@ class BridgeConfig:
                 raise ConfigError(f"hand.node.{name} must be a finite number >= 0, got {v!r}",
                                   field=f"hand.node.{name}")
         for name in ("stall_timeout", "saturation", "max_sample_age", "max_ceiling",
-                     "deceleration", "max_travel"):
+                     "deceleration", "max_travel", "progress_step"):
             v = getattr(self, name)
             if v is not None and v <= 0:
                 raise ConfigError(f"hand.node.{name} must be > 0, got {v!r}",
                                   field=f"hand.node.{name}")
+        if self.threshold_lead > 1.0:
+            raise ConfigError(f"hand.node.threshold_lead must be a share in 0..1 of the hand's "
+                              f"command lag, got {self.threshold_lead}",
+                              field="hand.node.threshold_lead")
         for name in ("rise_margin", "free_margin"):
             if getattr(self, name) < 1.0:
                 raise ConfigError(f"hand.node.{name} must be >= 1 (it only adds caution), got "
@@ -226,6 +252,10 @@ class CloseRun:
         self.held_until = [0.0] * N_FINGERS  # sample time by which its stop has landed
         self.hold_finger = -1  # the finger whose prediction first stopped the touching ones
         self.touch_flex = [0.0] * N_FINGERS  # rad: each finger's flex at its first touch
+        # rad, s: each finger's furthest flex so far and the sample time it got there (by at
+        # least progress_step): a finger closing on that stops advancing is blocked
+        self.best_flex = [-math.inf] * N_FINGERS
+        self.progress_t = [0.0] * N_FINGERS
         self.velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
         cur_flex = [0.0] * N_FINGERS if latest is None else [float(f) for f in latest.flex]
         cur_pre = 0.0 if latest is None else float(latest.preshape)
@@ -239,6 +269,12 @@ class CloseRun:
         # per sensor: its reading when the close started (its offset), for contact detection
         self.base: list[list[float]] = [[0.0] * N_SENSORS for _ in range(N_FINGERS)]
         self.prev_max: list[float] | None = None
+        self.prev_spt = [0.0] * N_FINGERS  # each finger's significant pressure last sample
+        # per finger: its last rise_window one-sample rises of the significant pressure,
+        # counts/s (the threshold stop's lead uses their mean: one sample's rise jumps as
+        # sensors enter and leave the top 30 %)
+        self.spt_rises: list[list[float]] = [[] for _ in range(N_FINGERS)]
+        self.lead = 0.0  # s: the lead of a threshold stop predicted ahead (for the log)
         self.prev_flex = [0.0] * N_FINGERS
         self.prev_seq = 0
         # per finger: the last rise_window one-sample rises of its highest sensor, counts/s
@@ -370,17 +406,41 @@ class CloseRun:
                             self.hold_finger = k
                         if all(held):
                             return self._stop(s, "ceiling", k)
-            if self.hold_finger >= 0 and all(
-                    held[j] or (touched[j] and flex[j] - self.touch_flex[j] >= self.cfg.max_travel)
-                    for j in range(N_FINGERS)):
-                # the fingers that closed on after the others stopped have reached the head and
-                # pressed max_travel into it: the close ends. Closing them on to their own
-                # threshold curled one under a head it had met on its flank, where the pressure
-                # rose 8× faster than any sample before showed (104 on a late hand)
-                return self._stop(s, "ceiling", self.hold_finger)
+            if self.phase == CLOSING and self.cfg.threshold_lead > 0.0:
+                ahead = self._lead_stop(s, now, flex, dt)
+                if ahead >= 0:
+                    return self._stop(s, "threshold", ahead)
+            step_rad, far, prog = self.cfg.progress_step, self.best_flex, self.progress_t
+            for k in range(N_FINGERS):
+                if flex[k] >= far[k] + step_rad:
+                    far[k], prog[k] = flex[k], s.stamp
+            if self.hold_finger >= 0:
+                blocked_since = s.stamp - self.latency - self.cfg.progress_time
+                if all(held[j]
+                       or (touched[j] and flex[j] - self.touch_flex[j] >= self.cfg.max_travel)
+                       or prog[j] < blocked_since
+                       for j in range(N_FINGERS)):
+                    # the fingers that closed on after the others stopped have reached the
+                    # head and pressed max_travel into it, or make no more progress toward it
+                    # (blocked, or at the end of their travel): the close ends and the cell
+                    # lifts with the fingers that pressed. Closing them on to their own
+                    # threshold curled one under a head it had met on its flank, where the
+                    # pressure rose 8× faster than any sample before showed (104 on a late
+                    # hand); waiting for a blocked one ran the close to its timeout (a miss)
+                    return self._stop(s, "ceiling", self.hold_finger)
             prev[0], prev[1], prev[2] = mx[0], mx[1], mx[2]
         else:
             self.prev_max = [mx[0], mx[1], mx[2]]
+        ps = self.prev_spt
+        if prev is not None:
+            steps = s.seq - self.prev_seq
+            dts = (steps if steps > 0 else 1) * self.period
+            for k in range(N_FINGERS):
+                h = self.spt_rises[k]
+                h.append((spt[k] - ps[k]) / dts)
+                if len(h) > self.cfg.rise_window:
+                    del h[0]
+        ps[0], ps[1], ps[2] = spt[0], spt[1], spt[2]
         self.prev_flex = flex
         self.prev_seq = s.seq
         if s.stamp - self.t0 >= self.cmd.timeout:
@@ -420,6 +480,39 @@ class CloseRun:
             self._set_velocity()
             return SET_VELOCITY
         return NONE
+
+    def _lead_stop(self, s: TactileSample, now: float | None, flex: list[float],
+                   dt: float) -> int:
+        """The finger whose threshold stop must be sent now to land on its threshold, or -1.
+
+        Only a finger in its final approach whose slow-down has landed (seen no faster than
+        the final speed): at a first touch the rise is the fast approach's, which the slow-down
+        already sent is about to end, and leading by it stopped fingers far short. A held
+        finger's rise is already in flight (its stop was sent): it stops the hand only when it
+        crosses, as before. Several: the one furthest past its threshold, as in a crossing."""
+        age = 0.0 if now is None else max(0.0, now - s.stamp)
+        spt, ps, thr = self.spt, self.prev_spt, self.thr
+        cap = 1.25 * self.final_speed
+        lag = self.cfg.threshold_lead * self.command_lag
+        best, best_ratio = -1, 0.0
+        for k in range(N_FINGERS):
+            if self.fast[k] or self.held[k]:
+                continue
+            v = (flex[k] - self.prev_flex[k]) / dt
+            if v > cap:
+                continue
+            h = self.spt_rises[k]
+            rise = ((spt[k] - ps[k]) / dt + sum(h)) / (len(h) + 1)
+            if rise <= 0.0:
+                continue
+            if v < self.velocity[k]:
+                v = self.velocity[k]
+            lead = age + lag + v * self.decel_time
+            r = (spt[k] + rise * lead) / thr[k]
+            if r >= 1.0 and r > best_ratio:
+                best, best_ratio = k, r
+                self.lead = lead
+        return best
 
     def _touching(self, k: int, row: list[float]) -> bool:
         """A sensor of finger k reads ``contact_level`` above where it read at the start.
@@ -694,7 +787,8 @@ class Bridge:
         assert run.result is not None
         self._log.info("close_done", reason=run.result.reason, finger=run.result.finger,
                        seq=run.result.seq, spt=[round(v, 2) for v in run.result.spt.tolist()],
-                       lookahead_ms=round(1000 * run.lookahead, 1))
+                       lookahead_ms=round(1000 * run.lookahead, 1),
+                       lead_ms=round(1000 * run.lead, 1))
         if run.result.reason == "behind":
             self._log.error("bridge_behind", max_lag=round(run.max_lag, 4),
                             limit=self.cfg.max_sample_age,

@@ -211,7 +211,7 @@ class Condition:
 
     name: str
     rate: float = 5.0  # sim / wall time asked for
-    hand: dict[str, float] = field(default_factory=dict)  # [hand] sim backend options
+    hand: dict[str, Any] = field(default_factory=dict)  # [hand] sim backend (+ node) options
     busy: bool = False  # a busy-loop process beside the cell for the whole run
     # share of closes expected to end on their threshold (the rest: the predictive ceiling).
     # A hand 130 ms late at the final speed leaves the ceiling to decide most closes: its
@@ -225,6 +225,12 @@ LOADED = Condition("rate 5, host loaded", busy=True)
 LATE = Condition("hand obeys 40–130 ms late", rate=10.0,
                  hand={"command_lag_min": 0.04, "command_lag_max": 0.13, "deceleration": 10.0},
                  threshold_share=1 / 100)
+# the same hand with the threshold stop leading by 0.75 of its lag (cellctl run's embedded
+# default: cellctl.run.EMBEDDED_HAND): the stops it sends early must keep the ceiling too
+LATE_LEAD = Condition("hand 40–130 ms late, threshold stop leading", rate=10.0,
+                      hand={"command_lag_min": 0.04, "command_lag_max": 0.13,
+                            "deceleration": 10.0, "node": {"threshold_lead": 0.75}},
+                      threshold_share=1 / 100)
 
 
 @contextmanager
@@ -250,6 +256,9 @@ class RunResult:
     reasons: dict[str, int]
     wall_s: float
     sim_s: float
+    # counts per threshold stop: how far the highest significant pressure after the stop (the
+    # fingers at rest) ended past that finger's threshold; negative: short of it
+    overshoot: list[float] = field(default_factory=list)
 
 
 THRESHOLD_MIX = ("teacher", "under_ceiling", "high")
@@ -278,6 +287,7 @@ async def run_closes(condition: Condition, n: int, out_dir: Path, seed: int = 0,
     rng = np.random.default_rng(seed)
     teacher = SimTeacher(seed=seed + 1, inconsistent_share=0.0)
     reasons: dict[str, int] = {}
+    overshoot: list[float] = []
     rec = Recorder(out_dir / "recordings", RecorderSettings(images=False, max_cycles=0),
                    cell_id="ceil", metadata={"config": config_metadata(cfg)})
     rec.open()
@@ -332,6 +342,9 @@ async def run_closes(condition: Condition, n: int, out_dir: Path, seed: int = 0,
                             timeout=4.0, preshape=float(plan.pre), flex_start=float(plan.f)),
                             timeout=30.0)
                         reasons[res.reason] = reasons.get(res.reason, 0) + 1
+                        if res.reason == "threshold":
+                            overshoot.append(float(np.max(np.asarray(res.peak_after_stop)
+                                                          - np.asarray(thr))))
                         # the recorder is fed over zenoh and may lag: let it catch up with the
                         # hand (the close's last samples) before the phase changes
                         latest = int(cell.clock.now() / period) - 2
@@ -355,6 +368,6 @@ async def run_closes(condition: Condition, n: int, out_dir: Path, seed: int = 0,
                     recorder_task.cancel()
                     inbox.undeclare()
     rec.close()
-    return RunResult(list(rec.files), n, reasons, wall, sim)
+    return RunResult(list(rec.files), n, reasons, wall, sim, overshoot)
 
 

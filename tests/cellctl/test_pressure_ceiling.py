@@ -31,6 +31,7 @@ from tests.cellctl.ceiling_check import (
     DEFAULT,
     FAST,
     LATE,
+    LATE_LEAD,
     LOADED,
     Condition,
     check_recording,
@@ -121,12 +122,16 @@ CONDITIONS = [
     pytest.param(FAST, 120, id="rate-20"),
     pytest.param(LOADED, 50, id="loaded-host"),
     pytest.param(LATE, 80, id="hand-40-130ms-late"),
+    pytest.param(LATE_LEAD, 40, id="hand-40-130ms-late-leading"),
 ]
 
 
 def _assert_promise(cond: Condition, n: int, rep: Any, res: Any) -> None:
+    over = np.asarray(res.overshoot)
     print(f"\n{cond.name}: {rep.line()}; stops {res.reasons}; {res.wall_s:.0f} s wall, "
-          f"sim ran at {res.sim_s / max(res.wall_s, 1e-9):.1f}×")
+          f"sim ran at {res.sim_s / max(res.wall_s, 1e-9):.1f}×; past the threshold after a "
+          f"threshold stop: median {np.median(over) if over.size else float('nan'):.1f}, "
+          f"max {over.max() if over.size else float('nan'):.1f} counts")
     assert len(rep.closes) == n, (len(rep.closes), n)
     assert rep.problems == [], rep.problems[:10]
     # both rules were exercised: the paper's threshold stop and the predictive ceiling
@@ -144,7 +149,7 @@ async def test_no_sensor_passes_the_ceiling(cond: Condition, n: int, tmp_path: P
 
 @pytest.mark.slow
 @pytest.mark.timeout(3600)
-@pytest.mark.parametrize("cond", [DEFAULT, FAST, LOADED, LATE], ids=lambda c: c.name)
+@pytest.mark.parametrize("cond", [DEFAULT, FAST, LOADED, LATE, LATE_LEAD], ids=lambda c: c.name)
 async def test_no_sensor_passes_the_ceiling_soak(cond: Condition, tmp_path: Path) -> None:
     res = await run_closes(cond, 400, tmp_path, seed=7)
     _assert_promise(cond, 400, check_recordings(res.recordings), res)
