@@ -9,6 +9,11 @@ Layout of ``MODEL_DIR``::
     report.json     the training report (``cellctl train``)
     checksums.json  SHA-256 of each of the three files above
 
+The model's checksum (what logs, cycle records and ``[policy] checksum`` quote) covers the policy
+itself, ``model.npz`` and ``model.json``: two trainings of the same demonstrations give the same
+policy but reports that differ in their wall-clock timings, and the checksum must name the policy.
+``report.json`` is still verified against ``checksums.json`` on every load.
+
 Loading verifies every checksum before anything is parsed, and ``np.load(allow_pickle=False)``
 refuses object arrays, so a model directory can never execute code. Writing is atomic: everything
 goes into a temporary sibling directory which is renamed into place only when complete; an
@@ -36,6 +41,7 @@ from cellctl.core.errors import PolicyError
 FORMAT = "cellctl-svr-policy"
 FORMAT_VERSION = 1
 FILES = ("model.npz", "model.json", "report.json")
+POLICY_FILES = ("model.npz", "model.json")  # what the model's checksum names: not the report
 CHECKSUMS = "checksums.json"
 
 REQUIRED_ARRAYS: dict[str, int] = {  # name -> ndim
@@ -55,9 +61,10 @@ def _sha256(path: Path) -> str:
 
 
 def combined_checksum(digests: dict[str, str]) -> str:
-    """One checksum naming the whole model (what logs and cycle records quote)."""
+    """One checksum naming the policy (what logs and cycle records quote): over the digests of
+    ``POLICY_FILES`` only, so a report's timings do not change the name of the same policy."""
     h = hashlib.sha256()
-    for name in sorted(digests):
+    for name in POLICY_FILES:
         h.update(f"{name}:{digests[name]}\n".encode())
     return h.hexdigest()
 

@@ -147,8 +147,9 @@ def test_failed_write_keeps_previous_model(model: Path, tmp_path: Path, monkeypa
     assert [p.name for p in tmp_path.iterdir()] == ["copy"]  # no temp dirs left behind
     # a successful rewrite replaces it completely
     report["n_kept"] = -5
-    new = artifact.write_model(d, arrays, meta, report)
+    new = artifact.write_model(d, {**arrays, "C": arrays["C"] * 2.0}, meta, report)
     assert Policy.load(d).checksum == new != before
+    assert artifact.read_model(d)[2]["n_kept"] == -5
     assert [p.name for p in tmp_path.iterdir()] == ["copy"]
 
 

@@ -3,6 +3,7 @@ required array, JSON of numpy values, the reader's refusals naming what to do.""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import stat
@@ -147,19 +148,45 @@ def test_numpy_values_in_the_report_are_written_as_plain_json(model: Path,
     assert not (tmp_path / "n").exists()
 
 
-def test_the_combined_checksum_names_the_model(model: Path, tmp_path: Path) -> None:
+def test_the_combined_checksum_names_the_policy_not_its_report(model: Path,
+                                                               tmp_path: Path) -> None:
     arrays, meta, report = _parts(model)
     a = artifact.write_model(tmp_path / "a", arrays, meta, report)
     b = artifact.write_model(tmp_path / "b", arrays, meta, report)
+    # the same policy with another report (a retraining's wall-clock timings) keeps its name
     c = artifact.write_model(tmp_path / "c", arrays, meta, {**report, "n_kept": -1})
-    assert a == b != c
-    assert artifact.read_model(tmp_path / "a")[3] == a
-    # one checksum over the per-file ones, each file's SHA-256 in checksums.json
+    d = artifact.write_model(tmp_path / "d", arrays, {**meta, "epsilon": -1.0}, report)
+    e = artifact.write_model(tmp_path / "e", {**arrays, "C": arrays["C"] * 2.0}, meta, report)
+    assert a == b == c
+    assert len({a, d, e}) == 3
+    assert artifact.read_model(tmp_path / "c")[3] == a
+    # the report is still verified on load, though its digest is not in the model's name
+    (tmp_path / "c" / "report.json").write_text('{"n_kept": 1}\n')
+    with pytest.raises(PolicyError, match=r"report.json does not match its checksum"):
+        artifact.read_model(tmp_path / "c")
+    # one checksum over the policy files' digests, each file's SHA-256 in checksums.json;
+    # recomputed here with hashlib from the files' bytes
     sums = json.loads((tmp_path / "a" / artifact.CHECKSUMS).read_text())
     assert sums["algorithm"] == "sha256" and set(sums["files"]) == set(artifact.FILES)
-    assert artifact.combined_checksum(sums["files"]) == a
-    swapped = dict(zip(sums["files"], reversed(list(sums["files"].values())), strict=True))
+    for name in artifact.FILES:
+        on_disk = (tmp_path / "a" / name).read_bytes()
+        assert sums["files"][name] == hashlib.sha256(on_disk).hexdigest()
+    names = "".join(f"{n}:{sums['files'][n]}\n" for n in ("model.npz", "model.json"))
+    want = hashlib.sha256(names.encode()).hexdigest()
+    assert a == want
+    swapped = {**sums["files"], "model.npz": sums["files"]["model.json"],
+               "model.json": sums["files"]["model.npz"]}
     assert artifact.combined_checksum(swapped) != a  # which file has which digest counts
+
+
+def test_two_trainings_of_the_same_demonstrations_have_one_checksum(tmp_path: Path) -> None:
+    d, _ = make_demos(60, 0.1, seed=3)
+    train(d, tmp_path / "one", FAST)
+    train(d, tmp_path / "two", FAST)
+    one, two = artifact.read_model(tmp_path / "one")[3], artifact.read_model(tmp_path / "two")[3]
+    arrays_one = (tmp_path / "one" / "model.npz").read_bytes()
+    assert arrays_one == (tmp_path / "two" / "model.npz").read_bytes()
+    assert one == two
 
 
 def test_a_checksum_file_naming_too_few_files_is_damaged(model: Path,
