@@ -312,7 +312,7 @@ def residual_components(states: Array, rel: Array, rel_pred: Array) -> Array:
 
 def _fit_predict(x_tr: Array, y_tr: Array, x_va: Array, c: float, gamma: float) -> Array:
     if np.ptp(y_tr) <= 1e-12:
-        return np.full(len(x_va), float(y_tr[0]) if len(y_tr) else 0.0)
+        return np.full(len(x_va), float(y_tr[0]))
     m = SVR(kernel="rbf", C=c, gamma=gamma, epsilon=0.1).fit(x_tr, y_tr)
     return np.asarray(m.predict(x_va))
 
@@ -322,6 +322,14 @@ def _fit_predict(x_tr: Array, y_tr: Array, x_va: Array, c: float, gamma: float) 
 # rounds grow as rows² (measured: 8,000 rows, 5 s per output and fold).
 CROSS_FIT_EXACT_MAX = 2500
 CROSS_FIT_LANDMARKS = 600
+
+
+def _training_rows(tr: NDArray[np.intp], keep: NDArray[np.bool_]) -> NDArray[np.intp]:
+    """A fold's training rows: its kept ones, or all of them when the last round rejected every
+    one (a handful of demonstrations, each off in its own way): the fold's prediction stays
+    out-of-fold either way, and an empty fit has nothing to predict with."""
+    kept = tr[keep[tr]]
+    return kept if len(kept) else tr
 
 
 def cross_fit(x: Array, y: Array, keep: NDArray[np.bool_], n_folds: int, seed: int,
@@ -335,7 +343,7 @@ def cross_fit(x: Array, y: Array, keep: NDArray[np.bool_], n_folds: int, seed: i
         return _cross_fit_approx(x, y, keep, folds, c, gamma, seed)
     jobs = []
     for tr, va in folds:
-        tr = tr[keep[tr]]
+        tr = _training_rows(tr, keep)
         mu, sd = y[tr].mean(axis=0), y[tr].std(axis=0)
         sd = np.where(sd > 1e-12, sd, 1.0)
         for k in range(y.shape[1]):
@@ -357,7 +365,7 @@ def _cross_fit_approx(x: Array, y: Array, keep: NDArray[np.bool_],
     pred = np.empty_like(y)
     n_out = y.shape[1]
     for tr, va in folds:
-        tr = tr[keep[tr]]
+        tr = _training_rows(tr, keep)
         sc = Scaler.fit(y[tr])
         model = fit_approx(x[tr], sc.transform(y[tr]), np.full(n_out, c), np.full(n_out, gamma),
                            0.1, CROSS_FIT_LANDMARKS, 40, seed)
@@ -400,8 +408,11 @@ def residual_filter(states: Array, actions: Array, opt: FilterOptions,
     for _ in range(opt.iterations):
         pred = cross_fit(x, rel, keep, opt.n_folds, opt.seed, opt.residual_c, gamma, n_jobs)
         comp = residual_components(s, rel, pred)
-        med = np.median(comp[keep], axis=0)
-        scale = np.maximum(1.4826 * np.median(np.abs(comp[keep] - med), axis=0), _SCALE_FLOOR)
+        # the yardstick of the kept rows; of all when the last round rejected every one (its
+        # refit is then the first round's again, and the loop ends on the same verdict)
+        ref = comp[keep] if keep.any() else comp
+        med = np.median(ref, axis=0)
+        scale = np.maximum(1.4826 * np.median(np.abs(ref - med), axis=0), _SCALE_FLOOR)
         z = (comp - med) / scale
         score = np.sqrt(np.mean(z * z, axis=1))
         new = score <= opt.cutoff

@@ -219,6 +219,65 @@ def test_above_the_exact_limit_the_cross_fit_goes_approximate(monkeypatch) -> No
                                   _cross_fit_approx(x, y, keep, folds, 3.0, 0.2, seed=6))
 
 
+def test_a_fold_whose_training_rows_were_all_rejected_is_fitted_on_all_of_them() -> None:
+    """Only the rows of one fold kept: that fold has no kept training row (np.ptp of an empty
+    target raised here). It is fitted on all its training rows, still out-of-fold; the other
+    folds on their kept rows, as scikit-learn's reference does."""
+    n, n_folds, seed = 20, 4, 3
+    x, y = _planted(n, seed)
+    folds = list(KFold(n_splits=n_folds, shuffle=True, random_state=seed).split(x))
+    va0 = folds[0][1]
+    keep = np.zeros(n, dtype=bool)
+    keep[va0] = True
+    got = cross_fit(x, y, keep, n_folds, seed, c=3.0, gamma=0.2, n_jobs=1)
+    want = _reference(x, y, np.ones(n, dtype=bool), n_folds, seed, c=3.0, gamma=0.2)
+    rest = np.setdiff1d(np.arange(n), va0)  # every other fold trains on the kept rows: va0
+    for k in range(2):  # output 2 is constant: itself either way
+        m = TransformedTargetRegressor(SVR(kernel="rbf", C=3.0, gamma=0.2, epsilon=0.1),
+                                       transformer=StandardScaler())
+        want[rest, k] = m.fit(x[va0], y[va0, k]).predict(x[rest])
+    _assert_close(got, want, y)
+    # and the approximate path (every row a landmark) falls back the same way
+    approx = _cross_fit_approx(x, y, keep, folds, 3.0, 0.2, seed=seed)
+    assert np.all(np.isfinite(approx))
+    err = np.max(np.abs(approx - want), axis=0)
+    assert np.all(err[:2] < 0.05 * y.std(axis=0)[:2]), err
+
+
+@pytest.mark.parametrize(("n", "share", "seed"), [(3, 0.5, 1), (4, 1.0, 0), (5, 0.7, 4)])
+def test_a_handful_of_demonstrations_each_off_its_own_way_is_judged(
+        n: int, share: float, seed: int) -> None:
+    """3 to 5 demonstrations, most of them mistakes: a round rejects all of a fold's training
+    rows (the filter raised there). Now every one is scored and the verdict is the scores'."""
+    d, _ = make_demos(n, share, seed)
+    res = consistency_filter(d.states, d.actions)
+    assert res.scores is not None and res.cutoff is not None
+    assert np.all(np.isfinite(res.scores)) and np.all(np.isfinite(res.g_s))
+    np.testing.assert_array_equal(res.keep, (res.scores <= res.cutoff) | (res.g_s < 0))
+
+
+def test_a_round_that_rejects_every_demonstration_keeps_the_yardstick_of_all(
+        monkeypatch) -> None:
+    """Three rows, each far off in its own components: the first round rejects all three. The
+    next one measures against all rows again (the kept ones are none: a median of nothing is
+    NaN, and NaN > cutoff is False: all three were then reported kept), so the verdict stays
+    the first round's: against scipy's normal MAD of every row, all rejected."""
+    d, _ = make_demos(3, 0.0, 0)
+    comp = np.zeros((3, 11))
+    for i in range(3):
+        comp[i, i::3] = 100.0 * (i + 1)  # row i off in components i, i+3, i+6, i+9
+    monkeypatch.setattr(pc, "residual_components", lambda s, rel, pred: comp.copy())
+    res = consistency_filter(d.states, d.actions)
+    med = np.median(comp, axis=0)
+    scale = np.maximum(median_abs_deviation(comp, axis=0, scale="normal"), pc._SCALE_FLOOR)
+    want = np.sqrt(np.mean(((comp - med) / scale) ** 2, axis=1))
+    assert np.all(want > 3.0)  # the case itself: every row off
+    assert res.scores is not None
+    np.testing.assert_allclose(res.scores, want, rtol=1e-4)
+    assert res.rounds == [3, 3]
+    assert not np.any(res.keep & (res.g_s >= 0))  # none kept but as a state outlier
+
+
 # --------------------------------------------------------------------- the rotation repair
 
 
