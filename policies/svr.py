@@ -134,8 +134,8 @@ def grouped_folds(groups: NDArray[np.int64], n_folds: int) -> list[tuple[NDArray
     n_groups = len(np.unique(groups))
     if n_groups < n_folds:
         raise ValueError(f"{n_groups} demonstrations cannot fill {n_folds} folds")
-    dummy = np.zeros((len(groups), 1))
-    return list(GroupKFold(n_splits=n_folds).split(dummy, groups=groups))
+    # GroupKFold reads only the number of rows of X: the groups themselves serve
+    return list(GroupKFold(n_splits=n_folds).split(groups, groups=groups))
 
 
 @dataclass
@@ -388,9 +388,9 @@ def grouped_subsample(groups: NDArray[np.int64], max_groups: int, seed: int
     """Rows of at most ``max_groups`` randomly drawn groups (demonstrations), all their
     copies included, in their original order."""
     uniq = np.unique(groups)
-    if len(uniq) <= max_groups:
-        return np.arange(len(groups))
-    pick = np.random.default_rng(seed).choice(uniq, size=max_groups, replace=False)
+    # with max_groups or fewer demonstrations the draw takes them all: every row, in order
+    pick = np.random.default_rng(seed).choice(uniq, size=min(max_groups, len(uniq)),
+                                              replace=False)
     return np.flatnonzero(np.isin(groups, pick))
 
 
