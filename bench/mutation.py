@@ -224,6 +224,15 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
     ("supervisor", "Supervisor.stop", r'self\.state == "stopping" or self\._phase_state',
      "equivalent: right after a stop the state is stopping exactly when the phase was capture "
      "or predict (the machine's only stop transitions into stopping)"),
+    ("supervisor", "Supervisor.*", r"self\._halting = None$",
+     "equivalent: None is as false as False (the flag is only ever tested for truth)"),
+    ("supervisor", "Supervisor.*",
+     r"_record_fault\(err, None\)$|_device_gone\(device, phase and self\.state\)",
+     "equivalent but for a race: the phase the runner names is the machine's state when it "
+     "faults (a phase's DeviceTimeout is the only fault that reaches the device-gone rewrite), "
+     "unless an operator's stop moves capture or predict to stopping in the one event-loop "
+     "step between the phase failing and the runner resuming; the record then names stopping "
+     "instead of the phase (a stop any sooner cancels the phase: no fault)"),
     ("artifact", "write_model",
      r"indent=(None|3)|fh, sort_keys=True|indent=2, default=|sort_keys=(None|False)",
      "layout only: json.load reads the files the same; indentation and key order change how "

@@ -533,7 +533,7 @@ class Supervisor:
                 self._tasks.append(asyncio.create_task(self._fault(DataError(
                     f"the recording stopped ({err}); the cell stops cycling: free space in "
                     f"{self.recorder.dir}, then start (a fresh recording is opened)",
-                    path=str(self.recorder.dir)), cancel=True)))
+                    path=str(self.recorder.dir)))))
             else:
                 self.last_fault = {"error": "DataError", "state": self.state,
                                    "message": f"the recording stopped ({err})"}
@@ -588,16 +588,15 @@ class Supervisor:
 
         await asyncio.gather(one("arm", self.arm.stop()), one("hand", self.hand.stop()))
 
-    async def _fault(self, err: BaseException, phase: str | None = None,
-                     cancel: bool = False) -> None:
-        """Motion stopped, the fault recorded, the machine in fault."""
+    async def _fault(self, err: BaseException, phase: str | None = None) -> None:
+        """Phase cancelled, motion stopped, the fault recorded, the machine in fault (a phase
+        that failed by itself has ended already: the runner faults after it)."""
         if self.state not in ACTIVE_STATES or self._halting:
             return  # the first fault (or an abort) already stops the cell
         self._halting = True
         self.needs_homing = True
         try:
-            if cancel:
-                self._cancel_phase()
+            self._cancel_phase()
             await self._halt_motion()
             await self._record_fault(err, phase)
         finally:
@@ -648,7 +647,7 @@ class Supervisor:
             self._ready_sent = True
             self.health.ready("devices present")
         if not alive and self.state in ACTIVE_STATES:
-            await self._fault(self._device_gone(device, self.state), cancel=True)
+            await self._fault(self._device_gone(device, self.state))
 
     async def _ready_timer(self) -> None:
         await self.clock.sleep(self.settings.supervisor.ready_timeout)
@@ -670,7 +669,7 @@ class Supervisor:
         # a task: _fault cancels the close phase and must not cancel this tactile reader
         self._tasks.append(asyncio.create_task(self._fault(GraspError(
             f"the hand's edge did not stop the close ({reason}); the supervisor stopped the "
-            "hand. Check the ReFlex bridge before restarting", device="hand"), cancel=True)))
+            "hand. Check the ReFlex bridge before restarting", device="hand"))))
 
 
 class _TransitionListener:

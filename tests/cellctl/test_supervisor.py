@@ -210,7 +210,10 @@ async def test_a_device_killed_mid_call_is_a_device_gone_whichever_arrives_first
     assert await settle(sup, "fault") == "fault"
     assert sup.last_fault is not None
     assert (sup.last_fault["error"], sup.last_fault["device"]) == ("DeviceError", "arm")
-    assert "went away" in sup.last_fault["message"]
+    # the state it went away in, the phase's (the third move: on the way down)
+    assert sup.last_fault["message"] == ("the arm went away during approach; check its "
+                                         "driver and link, then start or reset")
+    assert sup.last_fault["state"] == "approach"
     assert rig.arm.stops >= 1 and rig.hand.stops >= 1
 
 

@@ -89,6 +89,47 @@ async def test_a_halt_gives_a_hung_stop_the_stop_deadline_not_the_devices(
         await aio.wait_for(abort, 5)
 
 
+async def test_a_failed_stop_is_logged_naming_its_device_and_its_error(
+        rig: Rig, sup: Supervisor) -> None:  # noqa: F811
+    """The halt's log is where an operator learns which stop failed and why: the arm's stop
+    hung (its stop deadline's timeout, named by the arm), the hand's raised a bug of its own
+    (not a CellError: its repr, since it has no message). Both are logged, each once, and the
+    cell still aborts."""
+    emitted: list[tuple[str, str, dict[str, object]]] = []
+    emit = sup.emit
+
+    def record(level: str, event: str, **kw: object) -> None:
+        emitted.append((level, event, kw))
+        emit(level, event, **kw)
+
+    sup.emit = record  # type: ignore[method-assign]
+
+    async def broken_stop() -> None:
+        rig.hand.stops += 1
+        raise RuntimeError("the hand driver's socket is closed")
+
+    rig.hand.stop = broken_stop  # type: ignore[method-assign]
+    never = await _approach_with_a_held_arm_stop(rig, sup)
+    abort = asyncio.create_task(sup.abort())
+    try:
+        for _ in range(20):
+            await asyncio.sleep(0)
+        await sup.fake_clock.advance(sup.settings.supervisor.stop_deadline + 0.01)  # type: ignore[attr-defined]
+        assert await aio.wait_for(asyncio.shield(abort), 2) == "aborted"
+    finally:
+        never.set()
+        await aio.wait_for(abort, 5)
+    d = sup.settings.supervisor.stop_deadline
+    failed = sorted((kw["device"], kw["error"]) for level, event, kw in emitted
+                    if (level, event) == ("error", "stop_failed"))
+    assert failed == [
+        ("arm", f"the arm call took longer than {d:.1f} s; check the arm and its driver"),
+        ("hand", repr(RuntimeError("the hand driver's socket is closed"))),
+    ]
+    assert all(set(kw) == {"device", "error"} for level, event, kw in emitted
+               if event == "stop_failed")
+
+
 async def test_faults_arriving_while_the_first_halts_make_one_fault(
         rig: Rig, sup: Supervisor) -> None:  # noqa: F811
     """A device lost while the cell is already halting for another fault (the arm's stop still
