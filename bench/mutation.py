@@ -233,6 +233,11 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
      "unless an operator's stop moves capture or predict to stopping in the one event-loop "
      "step between the phase failing and the runner resuming; the record then names stopping "
      "instead of the phase (a stop any sooner cancels the phase: no fault)"),
+    ("supervisor", "Supervisor._device_changed", r"if not alive or self\.state in ACTIVE_STATES",
+     "equivalent: a device can come back during a cycle only after it went away in it (a cycle "
+     "starts only with every device present); that loss faulted the cell before the presence "
+     "task, which awaits its listeners in order, reports the return, or found the cell already "
+     "halting, and a fault while halting returns at once"),
     ("artifact", "write_model",
      r"indent=(None|3)|fh, sort_keys=True|indent=2, default=|sort_keys=(None|False)",
      "layout only: json.load reads the files the same; indentation and key order change how "

@@ -9,7 +9,9 @@ import asyncio
 import pytest
 
 from cellctl.core import aio
+from cellctl.core.clock import FakeClock
 from cellctl.core.errors import DeviceError
+from cellctl.health import Health
 from cellctl.supervisor import Supervisor
 from tests.cellctl.supervisor_fakes import Rig
 from tests.cellctl.test_supervisor import rig, settle, sup  # noqa: F401 (fixtures)
@@ -224,3 +226,41 @@ async def test_a_device_lost_mid_cycle_is_published_and_recorded(
     await asyncio.sleep(0.01)
     assert {"kind": "device", "device": "camera", "alive": True} in events
     assert sup.machine.all_devices_present
+
+
+class _Notes:
+    """systemd's notify socket, as Health writes to it."""
+
+    def __init__(self) -> None:
+        self.sent: list[str] = []
+
+    def notify(self, state: str) -> None:
+        self.sent.append(state)
+
+
+async def test_ready_goes_to_systemd_once_when_the_last_device_appears(rig: Rig) -> None:  # noqa: F811
+    """READY (Type=notify: systemd holds dependants until it) when every device is present,
+    not before, and once: a device lost and back later sends nothing more. A device back or
+    lost outside a cycle faults nothing."""
+    notes = _Notes()
+    cell = Supervisor(rig.config, None, rig.policy, clock=FakeClock(),
+                      health=Health(notes, env={}), **rig.kwargs())
+
+    async def present(device: str, alive: bool) -> None:
+        rig.presence.set(device, alive)
+        for _ in range(20):
+            await asyncio.sleep(0)
+
+    async with cell:
+        await present("camera", True)
+        await present("arm", True)
+        assert notes.sent == [] and not cell.machine.all_devices_present
+        await present("hand", True)
+        assert notes.sent == ["READY=1\nSTATUS=devices present"]
+        assert cell.machine.all_devices_present
+        await present("camera", False)
+        assert not cell.machine.all_devices_present
+        await present("camera", True)
+        await present("arm", True)  # no change: the presence reports none
+        assert notes.sent == ["READY=1\nSTATUS=devices present"]
+        assert cell.state == "idle" and cell.last_fault is None
