@@ -336,7 +336,8 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
      "equivalent: residual_filter's own n_jobs is None by default, as passed either way "
      "(cross_fit takes None as every core)"),
     ("consistency", "residual_filter",
-     r"np\.median\(comp\[keep\], (axis=None)?\)|comp\[keep\] \+ med|z = \(comp \+ med\)",
+     r"np\.median\((ref|comp\[keep\]), (axis=None)?\)|(ref|comp\[keep\]) \+ med"
+     r"|z = \(comp \+ med\)",
      "harmless: the ε-SVR fits a conditional median, so the out-of-fold residuals' medians "
      "sit within 0.1 robust σ of 0 in every component (measured on the planted "
      "400-demonstration set); subtracting, adding or pooling them moves a z by under 0.1 "
@@ -372,10 +373,6 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
     ("consistency", "cross_fit", r"np\.where\(sd > 1e-12, sd, 2\.0\)",
      "equivalent: a column with sd ≤ 1e-12 standardises to a spread ≤ 1e-12 in either unit, "
      "which _fit_predict fits as a constant: its prediction is the column's mean (± 1e-12)"),
-    ("consistency", "_fit_predict",
-     r"if \(len\(y_tr\)\) or True else 0\.0|if len\(y_tr\) else 1\.0",
-     "unreachable: np.ptp of an empty target raises before the branch, so the fallback for "
-     "no training rows never runs"),
     ("consistency", "_rotations", r"det\[det == 0\] = (None|2\.0)|det\[det == 1\] = 1\.0",
      "equivalent: u and vt are orthogonal, so det(u vt) is ±1 and its sign never 0: the guard "
      "never acts (a 1 set to 1 changes nothing)"),
