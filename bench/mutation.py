@@ -224,8 +224,6 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
     ("supervisor", "Supervisor.stop", r'self\.state == "stopping" or self\._phase_state',
      "equivalent: right after a stop the state is stopping exactly when the phase was capture "
      "or predict (the machine's only stop transitions into stopping)"),
-    ("supervisor", "Supervisor.*", r"self\._halting = None$",
-     "equivalent: None is as false as False (the flag is only ever tested for truth)"),
     ("supervisor", "Supervisor.*",
      r"_record_fault\(err, None\)$|_device_gone\(device, phase and self\.state\)",
      "equivalent but for a race: the phase the runner names is the machine's state when it "
@@ -612,10 +610,26 @@ def _log_only(diff: str) -> bool:
     return True
 
 
+# Survivors whose reason depends on the line replaced as well as on its replacement (the same
+# added line is equivalent for one original and a bug for another): (module, function glob,
+# regex of the removed lines, regex of the added lines, reason).
+EXPLAINED_CHANGES: tuple[tuple[str, str, str, str, str], ...] = (
+    ("supervisor", "Supervisor.*", r"self\._halting = False$", r"self\._halting = None$",
+     "equivalent: None is as false as False when the flag is cleared (it is only ever tested "
+     "for truth)"),
+)
+
+
 def _explain(module: str, function: str, diff: str) -> str:
     import fnmatch
     plus = "\n".join(line for line in diff.splitlines() if line.startswith("+")
                      and not line.startswith("+++"))
+    minus = "\n".join(line for line in diff.splitlines() if line.startswith("-")
+                      and not line.startswith("---"))
+    for mod, fn, rx_minus, rx_plus, why in EXPLAINED_CHANGES:
+        if (mod == module and fnmatch.fnmatch(function, fn) and re.search(rx_minus, minus, re.M)
+                and re.search(rx_plus, plus, re.M)):
+            return why
     for mod, fn, rx, why in EXPLAINED:
         if mod == module and fnmatch.fnmatch(function, fn) and re.search(rx, plus, re.M):
             return why

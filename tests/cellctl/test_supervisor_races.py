@@ -202,3 +202,31 @@ async def test_a_stop_during_predict_does_not_wait_for_the_policy(
         assert not free.is_set()  # the policy has not answered
     finally:
         free.set()
+
+
+async def test_an_abort_while_a_phase_result_moves_the_machine_starts_no_next_phase(
+        rig: Rig, sup: Supervisor) -> None:  # noqa: F811
+    """predict's result carries the machine on to approach while an abort waits for it (the
+    machine's lock: a transition awaits its listeners). The runner, free again before the abort
+    has the machine, must see the cell halting and start nothing: an approach started then
+    ran on in aborted, and its move reached the arm after the abort's stop."""
+    aborting: list[asyncio.Task[str]] = []
+
+    def on_event(e: dict[str, Any]) -> None:
+        if e.get("kind") == "transition" and e.get("event") == "predicted" and not aborting:
+            aborting.append(asyncio.create_task(sup.abort(sender="floor")))
+
+    sup.event_hooks.append(on_event)
+    await sup.start(cycles=1)
+    await settle(sup, "aborted")
+    assert aborting and await wait_for(aborting[0], 5) == "aborted"
+    moves = len(rig.arm.moves)
+    for _ in range(50):
+        await asyncio.sleep(0)
+    await sup.fake_clock.advance(30.0)  # type: ignore[attr-defined]
+    for _ in range(50):
+        await asyncio.sleep(0)
+    # the moves of capture (home, over the lettuce) only: none toward it after the abort
+    assert len(rig.arm.moves) == moves
+    assert rig.gate.calls.get("preshape", 0) == 0  # approach's first hand call never came
+    assert sup.state == "aborted"
