@@ -230,3 +230,6 @@ async def test_an_abort_while_a_phase_result_moves_the_machine_starts_no_next_ph
     assert len(rig.arm.moves) == moves
     assert rig.gate.calls.get("preshape", 0) == 0  # approach's first hand call never came
     assert sup.state == "aborted"
+    # the cycle's record says who ended it
+    assert sup.cycle is not None and sup.cycle.finished
+    assert (sup.cycle.outcome, sup.cycle.fault) == ("aborted", "aborted by floor")
