@@ -166,7 +166,8 @@ async def test_start_refuses_a_cycle_count_that_is_not_positive(
         rig: Rig, sup: Supervisor, cycles: object) -> None:  # noqa: F811
     with pytest.raises(CommandRefused, match="cycles must be a positive integer") as err:
         await sup.start(cycles=cycles)  # type: ignore[arg-type]
-    assert err.value.context.get("verb") == "start" and sup.state == "idle"
+    # its context, as every refusal's: the verb and the state it was refused in
+    assert err.value.context == {"verb": "start", "state": "idle"} and sup.state == "idle"
 
 
 async def test_start_with_a_cycle_budget_counts_it(rig: Rig, sup: Supervisor) -> None:  # noqa: F811
