@@ -110,11 +110,24 @@ async def test_a_hand_stop_that_hangs_is_given_up_after_stop_deadline(
         await release.wait()  # does not return while the test watches
 
     monkeypatch.setattr(cell.hand, "stop", stop)
+    emitted: list[tuple[str, dict[str, object]]] = []
+    emit = s.emit
+
+    def record(level: str, event: str, **kw: object) -> None:
+        emitted.append((event, kw))
+        emit(level, event, **kw)
+
+    s.emit = record  # type: ignore[method-assign]
     async with s:
         try:
             await hang_the_second_line_stop(cell, s, clock, stops)
         finally:
             release.set()  # the shutdown's own stop returns
+    # the log names the stop that failed, once per stop given up: the second line's, then the
+    # fault's halt's
+    failed = [kw for event, kw in emitted if event == "stop_failed"]
+    assert failed[:2] == [{"device": "hand", "error": "the hand call took longer than 1.0 s; "
+                                                     "check the hand and its driver"}] * 2
 
 
 async def hang_the_second_line_stop(rig: Rig, sup: Supervisor, clock: FakeClock,  # noqa: F811
