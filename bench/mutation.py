@@ -212,11 +212,6 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
      "raises"),
     ("supervisor", "Supervisor.*", r'sender: str = "(XXunknownXX|UNKNOWN)"',
      "unused default: the command server always passes the sender"),
-    ("supervisor", "Supervisor.reset", r'self\.arm\.reset\(\), (None|)\)$',
-     "equivalent: call() falls back to the device's own deadline, the very one passed"),
-    ("supervisor", "Supervisor.reset", r'self\.call\((None|"XXarmXX"|"ARM"), self\.arm\.reset',
-     "log only: with the deadline given, the device name only labels a timeout's message, "
-     "which reset logs (arm_reset_failed) and does not raise"),
     ("supervisor", "Supervisor._second_line_stop",
      r'self\.call\((None|"XXhandXX"|"HAND"), self\.hand\.stop',
      "log only: with the deadline given, the device name only labels a timeout's message, "

@@ -322,7 +322,7 @@ class Supervisor:
         if before in ("fault", "aborted"):
             self._starting, self._start_cancelled = True, False
             try:
-                await self.call("arm", self.arm.reset(), self.deadlines["arm"])
+                await self.call("arm", self.arm.reset())
             except CellError as err:
                 raise self._refuse("start", f"the arm did not reset ({err.message})") from err
             finally:
@@ -379,7 +379,7 @@ class Supervisor:
         if before not in ("fault", "aborted"):
             raise self._refuse("reset", "only fault or aborted can be reset")
         try:
-            await self.call("arm", self.arm.reset(), self.deadlines["arm"])
+            await self.call("arm", self.arm.reset())
         except CellError as err:  # reset still clears the cell; start retries the arm reset
             self.emit("warning", "arm_reset_failed", error=err.message)
         if not await self._send("reset", expect=before):

@@ -246,3 +246,32 @@ async def test_an_abort_while_a_phase_result_moves_the_machine_starts_no_next_ph
     # the cycle's record says who ended it
     assert sup.cycle is not None and sup.cycle.finished
     assert (sup.cycle.outcome, sup.cycle.fault) == ("aborted", "aborted by floor")
+
+
+async def test_a_reset_whose_arm_reset_hangs_clears_the_cell_and_says_so(
+        rig: Rig, sup: Supervisor) -> None:  # noqa: F811
+    """The arm's reset is bounded by the arm's deadline (5 s); past it the reset still clears
+    the cell (start retries the arm's reset) and the log says which call failed and why."""
+    await into(rig, sup, "fault")
+    emitted: list[tuple[str, dict[str, object]]] = []
+    emit = sup.emit
+
+    def record(level: str, event: str, **kw: object) -> None:
+        emitted.append((event, kw))
+        emit(level, event, **kw)
+
+    sup.emit = record  # type: ignore[method-assign]
+    rig.gate.hang["reset"] = 0
+    resetting = asyncio.create_task(sup.reset(sender="ops"))
+    await wait_for(rig.gate.entered.wait(), 5)
+    await sup.fake_clock.advance(4.9)  # type: ignore[attr-defined]
+    for _ in range(20):
+        await asyncio.sleep(0)
+    assert not resetting.done()  # within the arm's deadline
+    await sup.fake_clock.advance(0.2)  # type: ignore[attr-defined]
+    try:
+        assert await wait_for(resetting, 5) == "idle"
+    finally:
+        rig.gate.release.set()
+    assert [kw for event, kw in emitted if event == "arm_reset_failed"] == [
+        {"error": "the arm call took longer than 5.0 s; check the arm and its driver"}]
