@@ -610,7 +610,8 @@ def _log_only(diff: str) -> bool:
 # added line is equivalent for one original and a bug for another): (module, function glob,
 # regex of the removed lines, regex of the added lines, reason).
 EXPLAINED_CHANGES: tuple[tuple[str, str, str, str, str], ...] = (
-    ("supervisor", "Supervisor.*", r"self\._halting = False$", r"self\._halting = None$",
+    ("supervisor", "Supervisor.*", r"self\._(halting|starting) = False$",
+     r"self\._(halting|starting) = None$",
      "equivalent: None is as false as False when the flag is cleared (it is only ever tested "
      "for truth)"),
 )

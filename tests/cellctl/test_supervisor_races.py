@@ -12,10 +12,10 @@ import pytest
 
 from cellctl.core.aio import wait_for
 from cellctl.core.clock import FakeClock
-from cellctl.core.errors import CommandRefused
+from cellctl.core.errors import CommandRefused, DataError
 from cellctl.settings import Settings
 from cellctl.supervisor import Supervisor
-from tests.cellctl.supervisor_fakes import Rig
+from tests.cellctl.supervisor_fakes import Rig, device_error
 from tests.cellctl.test_supervisor import rig, settle, sup  # noqa: F401 (fixtures)
 from tests.cellctl.test_supervisor_safety import into
 
@@ -46,10 +46,61 @@ async def test_an_abort_while_start_resets_the_arm_cancels_the_start(
     # already aborted: the abort is not refused, it cancels the pending start
     assert await sup.abort(sender="floor") == "aborted"
     rig.gate.release.set()
-    with pytest.raises(CommandRefused, match="an abort arrived while the arm was resetting"):
+    with pytest.raises(CommandRefused) as err:
         await starting
+    assert err.value.message == ("start refused in state aborted: an abort arrived while the "
+                                 "arm was resetting")
+    assert err.value.context["verb"] == "start"
     await asyncio.sleep(0.01)
     assert sup.state == "aborted" and rig.arm.moves == []
+    # the start is over: the next abort in aborted is refused again, not taken for another
+    # pending start's cancel
+    with pytest.raises(CommandRefused, match="already aborted"):
+        await sup.abort(sender="floor")
+
+
+class _UnwritableRecording:
+    """A recording whose disk filled: failed, and reopening it fails too."""
+
+    failed = True
+    path = None
+
+    def reopen(self) -> None:
+        raise DataError("no space left on /var/lib/cellctl", path="/var/lib/cellctl")
+
+
+# (what is wrong, the state start is sent in, the refusal's message)
+START_REFUSALS = [
+    ("camera missing", "idle", "start refused in state idle: device(s) not present: camera; "
+                               "start their drivers and check the bus"),
+    ("arm reset fails", "fault", "start refused in state fault: the arm did not reset (arm "
+                                 "broke)"),
+    ("recording unwritable", "idle", "start refused in state idle: the recording cannot be "
+                                     "written (no space left on /var/lib/cellctl)"),
+]
+
+
+@pytest.mark.parametrize(("wrong", "state", "message"), START_REFUSALS)
+async def test_start_refuses_saying_what_is_wrong(rig: Rig, sup: Supervisor, wrong: str,  # noqa: F811
+                                                  state: str, message: str) -> None:
+    await into(rig, sup, state)
+    moves = len(rig.arm.moves)
+    if wrong == "camera missing":
+        rig.presence.set("camera", False)
+        for _ in range(20):
+            await asyncio.sleep(0)
+    elif wrong == "arm reset fails":
+        rig.gate.errors["reset"] = (0, device_error("arm"))
+    else:
+        sup.recorder = _UnwritableRecording()  # type: ignore[assignment]
+    try:
+        with pytest.raises(CommandRefused) as err:
+            await sup.start(cycles=1, sender="ops")
+    finally:
+        sup.recorder = None
+    assert err.value.message == message
+    assert (err.value.context["verb"], err.value.context["state"]) == ("start", state)
+    assert sup.state == state and len(rig.arm.moves) == moves  # nothing moved
 
 
 async def test_every_second_line_stop_is_counted(rig: Rig, sup: Supervisor) -> None:  # noqa: F811
