@@ -121,3 +121,24 @@ def test_a_flex_only_precurl_before_any_sample_keeps_the_preshape_at_zero() -> N
     assert (r.target_flex, r.target_pre) == ((0.5, 0.5, 0.5), 0.0)
     assert r.step(sample(0, contact=False)) == SET_POSITION
     assert r.step(sample(1, flex=(0.5, 0.5, 0.5), contact=False)) == SET_VELOCITY
+
+
+def test_a_free_finger_predicted_past_the_ceiling_with_the_others_held_stops_the_hand() -> None:
+    """A hand 0.25 s late (stop latency 1/32 + 1/32 + 1/4 = 5/16 s): fingers 0 and 1 held one
+    after the other while finger 2 still closes free; then finger 2, not yet touching (4.9
+    counts, under the contact level 5), rises so fast that 4.9 + 2·(32·4.9)·5/16 = 102.9 ≥
+    100. Held with the touching ones it leaves no finger closing: the whole hand stops, named
+    by finger 2, whose prediction ended the close."""
+    cmd = CloseCommand(thresholds=np.full(3, 99.0), ceiling=100.0, timeout=5.0)
+    r = CloseRun(cmd, CFG, None, PERIOD, 0.25, math.inf)
+    assert r.latency == 5 / 16
+    assert r.step(touching(0, (30.0, 0.0, 0.0), (0.0, 0.0, 0.0), ONLY0)) == SET_VELOCITY
+    # finger 0: 30 → 40, 40 + 2·320·5/16 = 240 ≥ 100, held alone (1 and 2 close free)
+    assert r.step(touching(1, (40.0, 0.0, 0.0), (0.02, 0.05, 0.05), ONLY0)) == SET_VELOCITY
+    # finger 1 touches, 0 → 10: 10 + 2·320·5/16 = 210, held too; finger 2 closes on
+    s = touching(2, (40.0, 10.0, 0.0), (0.02, 0.10, 0.10), (True, True, False))
+    assert r.step(s) == SET_VELOCITY and r.held == [True, True, False]
+    s = touching(3, (40.0, 10.0, 4.9), (0.02, 0.10, 0.15), (True, True, False))
+    assert r.step(s) == STOP
+    assert (r.reason, r.finger) == ("ceiling", 2) and r.held == [True, True, True]
+    assert r.stop_sample is s
