@@ -234,6 +234,12 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
      "starts only with every device present); that loss faulted the cell before the presence "
      "task, which awaits its listeners in order, reports the return, or found the cell already "
      "halting, and a fault while halting returns at once"),
+    ("supervisor", "Supervisor.start", r'self\._send\("start", (expect=None)?\)$',
+     "equivalent: nothing moves the machine between start's last state check and its "
+     "transition: the lock it takes is held across a yield only by a transition that has "
+     "already switched the state (python-statemachine switches it before awaiting the "
+     "listeners; test_a_start_from_fault_overtaken_by_an_abort_while_the_arm_resets_is_refused "
+     "covers the one wait in between, the arm's reset)"),
     ("artifact", "write_model",
      r"indent=(None|3)|fh, sort_keys=True|indent=2, default=|sort_keys=(None|False)",
      "layout only: json.load reads the files the same; indentation and key order change how "

@@ -77,6 +77,8 @@ START_REFUSALS = [
                                  "broke)"),
     ("recording unwritable", "idle", "start refused in state idle: the recording cannot be "
                                      "written (no space left on /var/lib/cellctl)"),
+    ("cycling", "capture", "start refused in state capture: the cell is already running; send "
+                           "stop or abort first"),
 ]
 
 
@@ -91,13 +93,14 @@ async def test_start_refuses_saying_what_is_wrong(rig: Rig, sup: Supervisor, wro
             await asyncio.sleep(0)
     elif wrong == "arm reset fails":
         rig.gate.errors["reset"] = (0, device_error("arm"))
-    else:
+    elif wrong == "recording unwritable":
         sup.recorder = _UnwritableRecording()  # type: ignore[assignment]
     try:
         with pytest.raises(CommandRefused) as err:
             await sup.start(cycles=1, sender="ops")
     finally:
         sup.recorder = None
+        rig.gate.release.set()
     assert err.value.message == message
     assert (err.value.context["verb"], err.value.context["state"]) == ("start", state)
     assert sup.state == state and len(rig.arm.moves) == moves  # nothing moved
@@ -326,3 +329,21 @@ async def test_a_reset_whose_arm_reset_hangs_clears_the_cell_and_says_so(
         rig.gate.release.set()
     assert [kw for event, kw in emitted if event == "arm_reset_failed"] == [
         {"error": "the arm call took longer than 5.0 s; check the arm and its driver"}]
+
+
+async def test_a_start_from_fault_overtaken_by_an_abort_while_the_arm_resets_is_refused(
+        rig: Rig, sup: Supervisor) -> None:  # noqa: F811
+    """From fault the abort cannot cancel the pending start (that is for an abort in
+    aborted): the start sees the cell moved on and is refused, its cycle budget untouched."""
+    await into(rig, sup, "fault")
+    budget = sup.status()["cycles_left"]
+    rig.gate.hang["reset"] = 0
+    starting = asyncio.create_task(sup.start(cycles=2, sender="ops"))
+    await wait_for(rig.gate.entered.wait(), 5)
+    assert await sup.abort(sender="floor") == "aborted"
+    rig.gate.release.set()
+    with pytest.raises(CommandRefused) as err:
+        await starting
+    assert err.value.message == ("start refused in state aborted: the cell went from fault to "
+                                 "aborted while starting; send start again")
+    assert sup.status()["cycles_left"] == budget and sup.state == "aborted"
