@@ -71,8 +71,9 @@ class _UnwritableRecording:
 
 # (what is wrong, the state start is sent in, the refusal's message)
 START_REFUSALS = [
-    ("camera missing", "idle", "start refused in state idle: device(s) not present: camera; "
-                               "start their drivers and check the bus"),
+    ("hand and camera missing", "idle", "start refused in state idle: device(s) not "
+                                        "present: hand, camera; start their drivers and check "
+                                        "the bus"),
     ("arm reset fails", "fault", "start refused in state fault: the arm did not reset (arm "
                                  "broke)"),
     ("recording unwritable", "idle", "start refused in state idle: the recording cannot be "
@@ -87,7 +88,8 @@ async def test_start_refuses_saying_what_is_wrong(rig: Rig, sup: Supervisor, wro
                                                   state: str, message: str) -> None:
     await into(rig, sup, state)
     moves = len(rig.arm.moves)
-    if wrong == "camera missing":
+    if wrong == "hand and camera missing":
+        rig.presence.set("hand", False)
         rig.presence.set("camera", False)
         for _ in range(20):
             await asyncio.sleep(0)
