@@ -69,7 +69,8 @@ MODULES: dict[str, Module] = {
                       "tests/drivers/test_bridge_loop.py",
                       "tests/drivers/test_bridge_per_finger.py",
                       "tests/drivers/test_bridge_blocked.py",
-                      "tests/drivers/test_bridge_lead.py")),
+                      "tests/drivers/test_bridge_lead.py",
+                      "tests/drivers/test_bridge_lead_bounds.py")),
     # the supervisor's second line and the frozen-stream watchdog
     "tactile": Module(("cellctl/supervisor/tactile.py",),
                       ("tests/cellctl/test_tactile_watch.py", "tests/cellctl/test_supervisor.py",

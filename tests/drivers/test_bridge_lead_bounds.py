@@ -1,0 +1,128 @@
+"""The threshold stop's lead (``CloseRun._lead_stop``) at its boundaries: the sample's age it
+adds, a finger it skips while another leads, a finger exactly at the speed its slow-down is
+taken to have landed at, a rise of a fraction of a count, the slow-down's share of the lead,
+and two fingers tied.
+
+Same time base as tests/drivers/test_bridge_lead.py (period 1/32 s, max sample age 1/32 s,
+command lag 1/8 s, lead share 0.75: a lead of 3/32 s with no slow-down and no age given;
+threshold 60): a finger whose significant pressure rises by r counts a sample is led by 3r
+counts. Each case's stopping sample is worked out by hand in its comment."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from drivers.messages import CloseCommand, TactileSample
+from drivers.reflex.bridge import STOP, BridgeConfig, CloseRun
+
+PERIOD = 1 / 32
+
+
+def _run(deceleration: float = math.inf, final_speed: float = 0.3) -> CloseRun:
+    cfg = BridgeConfig(max_sample_age=1 / 32, threshold_lead=0.75)
+    cmd = CloseCommand(thresholds=np.full(3, 60.0), ceiling=100.0, timeout=5.0,
+                       final_speed=final_speed)
+    return CloseRun(cmd, cfg, None, PERIOD, 1 / 8, deceleration)
+
+
+def _sample(seq: int, p: tuple[float, float, float], flex0: float = 0.0,
+            touch: tuple[bool, bool, bool] = (True, True, True)) -> TactileSample:
+    """One sensor per finger at ``p`` (its significant pressure); contact as ``touch`` says."""
+    pr = np.zeros((3, 9), np.float32)
+    c = np.zeros((3, 9), bool)
+    for k in range(3):
+        pr[k, 4] = p[k]
+        c[k, :] = touch[k]
+    return TactileSample(stamp=seq * PERIOD, seq=seq, pressure=pr, contact=c,
+                         flex=np.array([flex0, 0.0, 0.0], np.float32), preshape=0.0)
+
+
+def _first_stop(r: CloseRun, samples: list[TactileSample], age: float | None = None) -> int:
+    for s in samples:
+        if r.step(s, None if age is None else s.stamp + age) == STOP:
+            return s.seq
+    return -1
+
+
+def _rising(per_sample: float, fingers: tuple[int, ...] = (0,), start: float = 0.0,
+            n: int = 40, **kw: object) -> list[TactileSample]:
+    out = []
+    for i in range(n):
+        p = [0.0, 0.0, 0.0]
+        for k in fingers:
+            p[k] = start + per_sample * i
+        out.append(_sample(i, (p[0], p[1], p[2]), **kw))  # type: ignore[arg-type]
+    return out
+
+
+@pytest.mark.parametrize(("age", "stop_seq"), [
+    (None, 17),  # 3 a sample, led by 9: 51 + 9 = 60 at seq 17
+    # each sample 1/32 s old when decided (the oldest still decided on): led by 4/32 s, 12
+    # counts, 48 + 12 = 60 at seq 16
+    (1 / 32, 16),
+    # a bridge clock 1/32 s behind the hand's stamps: no negative age, the lead stays 3/32 s
+    (-1 / 32, 17),
+])
+def test_the_lead_adds_the_samples_age(age: float | None, stop_seq: int) -> None:
+    r = _run()
+    assert _first_stop(r, _rising(3.0), age) == stop_seq
+    assert (r.reason, r.finger) == ("threshold", 0)
+
+
+@pytest.mark.parametrize("touch0", [
+    False,  # finger 0 free, closing at the close speed (no contact, no pressure)
+    True,  # finger 0 touching, its slow-down not landed: 0.02 rad a sample, 0.64 rad/s
+])
+def test_a_finger_not_in_its_final_approach_is_skipped_and_the_next_one_leads(
+        touch0: bool) -> None:
+    # finger 0 is not led, and finger 1, in its final approach, is: 3 a sample, 51 + 9 = 60
+    # at seq 17
+    r = _run()
+    samples = [_sample(i, (0.0, 3.0 * i, 0.0), flex0=0.02 * i, touch=(touch0, True, True))
+               for i in range(40)]
+    assert _first_stop(r, samples) == 17
+    assert (r.reason, r.finger) == ("threshold", 1)
+
+
+@pytest.mark.parametrize(("step", "stop_seq"), [
+    # 3/256 rad a sample = 0.375 rad/s, exactly 1.25 × the final speed: its slow-down counts
+    # as landed, led (seq 17)
+    (3 / 256, 17),
+    # a hair faster: not yet slowed, not led; the crossing sample, 60 at seq 20
+    (3 / 256 + 1 / 4096, 20),
+])
+def test_the_slow_down_has_landed_at_exactly_one_and_a_quarter_final_speeds(
+        step: float, stop_seq: int) -> None:
+    r = _run()
+    samples = [_sample(i, (3.0 * i, 0.0, 0.0), flex0=step * i) for i in range(40)]
+    assert _first_stop(r, samples) == stop_seq
+
+
+def test_a_rise_of_a_count_a_second_is_led_by_its_fraction_of_a_count() -> None:
+    # 1/32 count a sample (1 count/s) from 59.75: led by 3/32 count, 59.90625 + 0.09375 = 60
+    # exactly at seq 5; unled it would cross at seq 8
+    r = _run()
+    assert _first_stop(r, _rising(1 / 32, start=59.75, n=12)) == 5
+
+
+@pytest.mark.parametrize(("deceleration", "stop_seq"), [
+    # final speed 0.25 rad/s, 4 rad/s²: the slow-down adds 0.25 · 0.5/4 = 1/32 s, a lead of
+    # 4/32 s (12 counts): 48 + 12 = 60 at seq 16
+    (4.0, 16),
+    (math.inf, 17),
+])
+def test_the_lead_adds_the_slow_down_of_the_final_speed(deceleration: float,
+                                                        stop_seq: int) -> None:
+    r = _run(deceleration, final_speed=0.25)
+    assert r.final_speed == 0.25
+    assert _first_stop(r, _rising(3.0)) == stop_seq
+
+
+def test_fingers_tied_on_a_lead_stop_report_the_lowest_index() -> None:
+    # fingers 1 and 2 rise alike: both led to 60 at seq 17; as in a crossing, the lowest
+    r = _run()
+    assert _first_stop(r, _rising(3.0, fingers=(1, 2))) == 17
+    assert (r.reason, r.finger) == ("threshold", 1)
