@@ -15,6 +15,7 @@ import math
 import numpy as np
 import pytest
 
+from cellctl.core.errors import ConfigError
 from drivers.messages import CloseCommand, TactileSample
 from drivers.reflex.bridge import STOP, BridgeConfig, CloseRun
 
@@ -126,3 +127,14 @@ def test_fingers_tied_on_a_lead_stop_report_the_lowest_index() -> None:
     r = _run()
     assert _first_stop(r, _rising(3.0, fingers=(1, 2))) == 17
     assert (r.reason, r.finger) == ("threshold", 1)
+
+
+@pytest.mark.parametrize(("value", "ok"), [(1.0, True), (1.0 + 1 / 1024, False)])
+def test_the_lead_share_may_be_the_whole_lag_and_no_more(value: float, ok: bool) -> None:
+    """1 (the whole command lag) is the largest share; above it the error names its field."""
+    if ok:
+        assert BridgeConfig(threshold_lead=value).threshold_lead == value
+        return
+    with pytest.raises(ConfigError) as err:
+        BridgeConfig(threshold_lead=value)
+    assert err.value.context == {"field": "hand.node.threshold_lead"}
