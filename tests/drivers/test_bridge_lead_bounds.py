@@ -18,6 +18,8 @@ import pytest
 from cellctl.core.errors import ConfigError
 from drivers.messages import CloseCommand, TactileSample
 from drivers.reflex.bridge import STOP, BridgeConfig, CloseRun
+from tests.drivers.node_fakes import ScriptedHand
+from tests.drivers.test_bridge import cmd, run_close
 
 PERIOD = 1 / 32
 
@@ -138,3 +140,28 @@ def test_the_lead_share_may_be_the_whole_lag_and_no_more(value: float, ok: bool)
     with pytest.raises(ConfigError) as err:
         BridgeConfig(threshold_lead=value)
     assert err.value.context == {"field": "hand.node.threshold_lead"}
+
+
+class _LateHand(ScriptedHand):
+    command_lag = 0.1  # s: its stops land this late (the lead leads by 0.75 of it)
+
+
+async def test_a_bridge_close_ended_by_a_lead_stop_reports_it_before_the_crossing() -> None:
+    """Through the bridge loop (its log of the lead included): finger 0 touching from the
+    start, its sensors rising 2 counts a sample; the close ends on a threshold stop led ahead,
+    below the threshold, where the paper's rule alone would end it past it."""
+    n = 60
+    pressures = []
+    for i in range(n):
+        p = np.zeros((3, 9), np.float32)
+        p[0, :] = 2.0 * i
+        pressures.append(p)
+    contact = [np.zeros((3, 9), bool) for _ in range(n)]
+    for c in contact:
+        c[0, :] = True
+    for lead, led in ((0.75, True), (0.0, False)):
+        hand = _LateHand(pressures, contact=contact)
+        result, _, _ = await run_close(hand, cmd((40.0, 90.0, 90.0), 100.0, timeout=2.0),
+                                       BridgeConfig(threshold_lead=lead))
+        assert (result.reason, result.finger) == ("threshold", 0)
+        assert (result.spt[0] < 40.0) == led, (lead, result.spt)
