@@ -280,6 +280,24 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
      "equivalent: _settle does not read the sample; any index below 0 is 'none'; a reading "
      "at or above the ceiling (at least 5 counts) is above 1 too; the flags are only tested "
      "for truth"),
+    ("bridge", "CloseRun.__init__",
+     r"self\.(held_until = \[1\.0\]|touch_flex = \[1\.0\]|hold_finger = -2"
+     r"|progress_t = \[1\.0\]|prev_spt = \[1\.0\])",
+     "equivalent: set before anything reads them (a finger's hold time when it is held and "
+     "read only while it is; its flex at its first touch, read only once it touched; each "
+     "finger's progress time and last significant pressure on the second sample, before the "
+     "block check and the lead read them); any hold_finger below 0 is 'none'"),
+    ("bridge", "CloseRun.__init__", r"self\.lead = 1\.0",
+     "log only: the lead goes only to close_done's lead_ms, and a lead stop sets it"),
+    ("bridge", "CloseRun.step", r"hold = None",
+     "equivalent: the flag is only tested for truth"),
+    ("bridge", "CloseRun._lead_stop", r"best, best_ratio = -2, 0\.0",
+     "equivalent: any index below 0 is 'none'"),
+    ("bridge", "CloseRun._lead_stop", r"if rise < 0\.0:",
+     "equivalent: with no rise the lead adds nothing, and a significant pressure already at "
+     "its threshold stopped the close in the crossing check before"),
+    ("bridge", "CloseRun._lead_stop", r"if v <= self\.velocity\[k\]:",
+     "equivalent: at equal speeds either one is taken"),
     ("bridge", "CloseRun.step", r"flex\[k\] - pflex\[k\] >= 1e-6",
      "equivalent: a finger moving exactly 1e-6 rad in a sample is below any encoder's "
      "resolution"),
@@ -421,11 +439,6 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
     ("bridge", "CloseRun.abort", r"self\.reason, self\.finger, self\.phase = reason, [-+][12],",
      "unobservable: a close stopped before any sample ends in an error, never a CloseResult, "
      "so its finger is reported nowhere"),
-    ("folds", "grouped_folds", r"np\.zeros\(\(len\(groups\), 2\)\)",
-     "equivalent: GroupKFold reads only the number of rows of X, never its columns"),
-    ("folds", "grouped_subsample", r"if len\(uniq\) < max_groups",
-     "equivalent: with exactly max_groups demonstrations, drawing all of them without "
-     "replacement keeps every row in its order, as the shortcut does"),
     ("folds", "grouped_subsample", r"replace=None",
      "equivalent: None is as false as False for numpy's choice"),
     ("tactile", "TactileMonitor.__init__", r'float\("-INF"\)',

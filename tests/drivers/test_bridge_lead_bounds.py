@@ -165,3 +165,76 @@ async def test_a_bridge_close_ended_by_a_lead_stop_reports_it_before_the_crossin
                                        BridgeConfig(threshold_lead=lead))
         assert (result.reason, result.finger) == ("threshold", 0)
         assert (result.spt[0] < 40.0) == led, (lead, result.spt)
+
+
+def _led(pressures: list[float], seqs: list[int] | None = None) -> int:
+    """Finger 0 in its final approach with these significant pressures (sample i at seq
+    ``seqs[i]``, stamped by it): the index of the sample the close stops in, or -1."""
+    r = _run()
+    for i, p in enumerate(pressures):
+        seq = i if seqs is None else seqs[i]
+        s = _sample(seq, (p, 0.0, 0.0))
+        if r.step(s) == STOP:
+            assert (r.reason, r.finger) == ("threshold", 0)
+            return i
+    return -1
+
+
+def test_the_rise_of_a_sample_after_a_gap_is_spread_over_the_gap() -> None:
+    # every other sample lost (seq 0, 2, 4, …), 6 counts between them: still 96 counts/s,
+    # led by 9: 54 + 9 = 63 ≥ 60 at the 10th sample (seq 18); 48 + 9 = 57 at the 9th does not
+    assert _led([6.0 * i for i in range(20)], [2 * i for i in range(20)]) == 9
+
+
+def test_a_repeated_seq_counts_as_one_period() -> None:
+    # 3 counts a sample, sample 16 repeating seq 15 (a burst's duplicate stamp): its rise is
+    # one period's, 96/s like the others, and the stop is the steady one's: 51 + 9 = 60 at
+    # sample 17
+    seqs = [i if i <= 15 else i - 1 for i in range(30)]
+    assert _led([3.0 * i for i in range(30)], seqs) == 17
+
+
+def test_the_lead_forgets_a_rise_older_than_its_window() -> None:
+    # a 10-count jump at sample 1 (a sensor entering the top 30 %), then 1 count a sample:
+    # once the jump has left the last three rises the lead is 3 counts, 57 + 3 = 60 at sample
+    # 48; a window that kept the jump (mean 104/s, 9.75 counts) would stop at 51, sample 42
+    assert _led([0.0] + [10.0 + i for i in range(60)]) == 48
+
+
+class _Progress:
+    """Finger 0 pressing from the start (30 → 50 at sample 1: held on its own while finger 2
+    still closes free), then at rest; finger 1 advancing ``step`` rad every 4 samples, finger
+    2 blocked at 0.05 rad from sample 1 on. progress_step 1/64 rad, progress_time 1/8 s: a
+    finger is blocked once its last progress is more than 1/16 + 1/8 = 6/32 s old."""
+
+    cfg = BridgeConfig(max_sample_age=1 / 32, progress_step=1 / 64, progress_time=1 / 8)
+
+    @classmethod
+    def first_stop(cls, step: float) -> tuple[int, str]:
+        r = CloseRun(CloseCommand(thresholds=np.full(3, 99.0), ceiling=100.0, timeout=1.0),
+                     cls.cfg, None, PERIOD, 0.0)
+        for seq in range(40):
+            p = np.zeros((3, 9), np.float32)
+            p[0, 4] = 30.0 if seq == 0 else 50.0
+            c = np.zeros((3, 9), bool)
+            c[0, :] = True
+            flex = (0.0 if seq == 0 else 0.02, (seq // 4) * step, 0.0 if seq == 0 else 0.05)
+            s = TactileSample(stamp=seq * PERIOD, seq=seq, pressure=p, contact=c,
+                              flex=np.asarray(flex, np.float32), preshape=0.0)
+            if r.step(s) == STOP:
+                return seq, r.reason
+        return -1, ""
+
+
+@pytest.mark.parametrize(("step", "stop"), [
+    # exactly progress_step every 4 samples (1/8 s): progress each time, never 6/32 s old:
+    # finger 1 closes on, the close runs to its 1 s timeout (sample 32)
+    (1 / 64, (32, "timeout")),
+    # a hair under it: only every second advance adds up to a step (samples 8, 16, …), so
+    # the last progress is 8/32 s old at sample 15: blocked there (at sample 14 it is 6/32 s
+    # old, not more), the close ends as a ceiling stop
+    (15 / 1024, (15, "ceiling")),
+])
+def test_progress_is_an_advance_of_at_least_progress_step(step: float,
+                                                          stop: tuple[int, str]) -> None:
+    assert _Progress.first_stop(step) == stop
