@@ -16,6 +16,20 @@ from cellctl.supervisor import Supervisor
 from tests.cellctl.supervisor_fakes import Rig
 from tests.cellctl.test_supervisor import rig, settle, sup  # noqa: F401 (fixtures)
 
+
+def record_events(cell: Supervisor) -> list[tuple[str, str, dict[str, object]]]:
+    """Every (level, event, fields) the supervisor logs from now on, logged as before."""
+    emitted: list[tuple[str, str, dict[str, object]]] = []
+    emit = cell.emit
+
+    def record(level: str, event: str, **kw: object) -> None:
+        emitted.append((level, event, kw))
+        emit(level, event, **kw)
+
+    cell.emit = record  # type: ignore[method-assign]
+    return emitted
+
+
 # (gate verb, call index that hangs, phase, expected fault: error, device, timeout in s);
 # the config's deadlines are 5 s per device, capture_timeout 10 s; the home move from far
 # away is given longer than the capture phase, so the phase's own bound ends it first; the
@@ -97,15 +111,7 @@ async def test_a_failed_stop_is_logged_naming_its_device_and_its_error(
     hung (its stop deadline's timeout, named by the arm), the hand's raised a bug of its own
     (not a CellError: its repr, since it has no message). Both are logged, each once, and the
     cell still aborts."""
-    emitted: list[tuple[str, str, dict[str, object]]] = []
-    emit = sup.emit
-
-    def record(level: str, event: str, **kw: object) -> None:
-        emitted.append((level, event, kw))
-        emit(level, event, **kw)
-
-    sup.emit = record  # type: ignore[method-assign]
-
+    emitted = record_events(sup)
     async def broken_stop() -> None:
         rig.hand.stops += 1
         raise RuntimeError("the hand driver's socket is closed")

@@ -17,6 +17,7 @@ from cellctl.settings import Settings
 from cellctl.supervisor import Supervisor
 from tests.cellctl.supervisor_fakes import Rig, device_error
 from tests.cellctl.test_supervisor import rig, settle, sup  # noqa: F401 (fixtures)
+from tests.cellctl.test_supervisor_halt import record_events
 from tests.cellctl.test_supervisor_safety import into
 
 
@@ -166,14 +167,7 @@ async def test_a_hand_stop_that_hangs_is_given_up_after_stop_deadline(
         await release.wait()  # does not return while the test watches
 
     monkeypatch.setattr(cell.hand, "stop", stop)
-    emitted: list[tuple[str, dict[str, object]]] = []
-    emit = s.emit
-
-    def record(level: str, event: str, **kw: object) -> None:
-        emitted.append((event, kw))
-        emit(level, event, **kw)
-
-    s.emit = record  # type: ignore[method-assign]
+    emitted = record_events(s)
     async with s:
         try:
             await hang_the_second_line_stop(cell, s, clock, stops)
@@ -181,7 +175,7 @@ async def test_a_hand_stop_that_hangs_is_given_up_after_stop_deadline(
             release.set()  # the shutdown's own stop returns
     # the log names the stop that failed, once per stop given up: the second line's, then the
     # fault's halt's
-    failed = [kw for event, kw in emitted if event == "stop_failed"]
+    failed = [kw for _, event, kw in emitted if event == "stop_failed"]
     assert failed[:2] == [{"device": "hand", "error": "the hand call took longer than 1.0 s; "
                                                      "check the hand and its driver"}] * 2
 
@@ -309,14 +303,7 @@ async def test_a_reset_whose_arm_reset_hangs_clears_the_cell_and_says_so(
     """The arm's reset is bounded by the arm's deadline (5 s); past it the reset still clears
     the cell (start retries the arm's reset) and the log says which call failed and why."""
     await into(rig, sup, "fault")
-    emitted: list[tuple[str, dict[str, object]]] = []
-    emit = sup.emit
-
-    def record(level: str, event: str, **kw: object) -> None:
-        emitted.append((event, kw))
-        emit(level, event, **kw)
-
-    sup.emit = record  # type: ignore[method-assign]
+    emitted = record_events(sup)
     rig.gate.hang["reset"] = 0
     resetting = asyncio.create_task(sup.reset(sender="ops"))
     await wait_for(rig.gate.entered.wait(), 5)
@@ -329,7 +316,7 @@ async def test_a_reset_whose_arm_reset_hangs_clears_the_cell_and_says_so(
         assert await wait_for(resetting, 5) == "idle"
     finally:
         rig.gate.release.set()
-    assert [kw for event, kw in emitted if event == "arm_reset_failed"] == [
+    assert [kw for _, event, kw in emitted if event == "arm_reset_failed"] == [
         {"error": "the arm call took longer than 5.0 s; check the arm and its driver"}]
 
 
