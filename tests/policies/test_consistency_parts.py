@@ -278,6 +278,26 @@ def test_a_round_that_rejects_every_demonstration_keeps_the_yardstick_of_all(
     assert not np.any(res.keep & (res.g_s >= 0))  # none kept but as a state outlier
 
 
+def test_the_yardstick_is_the_kept_demonstrations_residuals(monkeypatch) -> None:
+    """Ten demonstrations, two of them 100 off in every component: the first round, judged by
+    all ten, rejects the two; the next measures against the eight kept only (the outliers
+    must not widen the yardstick they are judged by), and settles. The scale reported is
+    scipy's normal MAD of the eight, floored."""
+    d, _ = make_demos(10, 0.0, 0)
+    rng = np.random.default_rng(3)
+    comp = rng.normal(0.0, 2.0, (10, 11))
+    comp[[2, 7]] = 100.0
+    monkeypatch.setattr(pc, "residual_components", lambda s, rel, pred: comp.copy())
+    res = consistency_filter(d.states, d.actions)
+    inliers = np.setdiff1d(np.arange(10), [2, 7])
+    want = np.maximum(median_abs_deviation(comp[inliers], axis=0, scale="normal"),
+                      pc._SCALE_FLOOR)
+    every = np.maximum(median_abs_deviation(comp, axis=0, scale="normal"), pc._SCALE_FLOOR)
+    assert np.all(np.abs(every - want) > 0.05 * want)  # the case itself: the two widen it
+    assert res.scale is not None and res.rounds[0] == 2
+    np.testing.assert_allclose(res.scale, want, rtol=1e-4)
+
+
 # --------------------------------------------------------------------- the rotation repair
 
 
