@@ -391,6 +391,32 @@ def test_the_residual_filters_state_model_is_drawn_from_the_seed(small) -> None:
     assert a.model_s.search != fit_one_class(s, 0.05, seed=0).search  # the seed shows here
 
 
+def test_a_state_model_passed_in_is_the_one_the_filter_uses(small) -> None:
+    """``state_model`` reuses an already fitted g_S (the residual filter's and eq. 3's): the
+    result carries that very model, and eq. 3 judges the state clause with its decisions."""
+    s, _ = canonical_states(small[0])
+    ms = fit_one_class(s, 0.3, seed=2)  # ν 0.3: not the one the filter would fit (0.05)
+    for method in ("residual", "eq3"):
+        res = consistency_filter(*small, FilterOptions(method=method), state_model=ms)
+        assert res.model_s is ms, method
+    np.testing.assert_array_equal(res.g_s, ms.decision(np.asarray(small[0], float)))
+
+
+def test_eq3_draws_both_svms_from_the_seed(small) -> None:
+    """eq. 3's g_D and g_S searches come from the option's seed (5 here), not a default."""
+    from policies.representation import demo_space
+
+    opt = FilterOptions(method="eq3", seed=5)
+    res = consistency_filter(*small, opt)
+    d = demo_space(np.asarray(small[0], float), small[1], opt.representation)
+    assert res.model_d is not None
+    assert res.model_d.search == fit_one_class(d, opt.nu_d, seed=5).search
+    assert res.model_d.search != fit_one_class(d, opt.nu_d, seed=0).search
+    s = np.asarray(small[0], float)
+    assert res.model_s.search == fit_one_class(s, opt.nu_s, seed=5).search
+    assert res.model_s.search != fit_one_class(s, opt.nu_s, seed=0).search
+
+
 # ------------------------------------------------------------------------- the report summary
 
 
