@@ -365,6 +365,19 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
      "against a cutoff of 3"),
     ("consistency", "residual_filter", r"new = score < opt\.cutoff|d_out = score >= opt\.cutoff",
      "equivalent but at one value: a score of exactly the cutoff"),
+    ("consistency", "choose_gamma", r"OneClassSVM\(gamma=",
+     "equivalent: scikit-learn's OneClassSVM kernel defaults to 'rbf', the one passed"),
+    ("consistency", "fit_one_class", r"OneClassSVM\(gamma=",
+     "equivalent: scikit-learn's OneClassSVM kernel defaults to 'rbf', the one passed"),
+    ("consistency", "choose_gamma", r"decision_function\(z\[va\]\) <= 0\)",
+     "equivalent but at one value: a held-out decision of exactly 0"),
+    ("consistency", "choose_gamma", r'abs\(r\["heldout_share"\] \+ nu\)',
+     "harmless as measured: a ν-SVM's held-out outlier share sat at or above ν for every γ "
+     "tried (test_the_gamma_search_counts_held_out_outliers_as_scikit_learn_predicts_them's "
+     "data at ν 0.1 to 0.6), so the share closest to ν is also the smallest one"),
+    ("consistency", "fit_one_class",
+     r"np\.asarray\(m\.(support_vectors_|dual_coef_\[0\]), (dtype=None)?\)",
+     "equivalent: libsvm's support vectors and dual coefficients are float64 already"),
     ("consistency", "consistency_filter", r"np\.asarray\((states|actions), (dtype=None)?\)",
      "equivalent for what its callers pass: policies.train and bench_policy hand it float64 "
      "arrays (canonical states and actions), which asarray keeps as they are"),

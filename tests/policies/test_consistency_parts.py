@@ -13,7 +13,7 @@ from scipy.stats import median_abs_deviation
 from sklearn.compose import TransformedTargetRegressor
 from sklearn.model_selection import KFold
 from sklearn.preprocessing import StandardScaler
-from sklearn.svm import SVR
+from sklearn.svm import SVR, OneClassSVM
 
 import policies.consistency as pc
 from policies.consistency import (
@@ -27,6 +27,7 @@ from policies.consistency import (
     _cross_fit_approx,
     _fit_predict,
     _rotations,
+    choose_gamma,
     consistency_filter,
     cross_fit,
     fit_one_class,
@@ -415,6 +416,28 @@ def test_eq3_draws_both_svms_from_the_seed(small) -> None:
     s = np.asarray(small[0], float)
     assert res.model_s.search == fit_one_class(s, opt.nu_s, seed=5).search
     assert res.model_s.search != fit_one_class(s, opt.nu_s, seed=0).search
+
+
+def test_the_gamma_search_counts_held_out_outliers_as_scikit_learn_predicts_them() -> None:
+    """choose_gamma's held-out outlier counts against scikit-learn's own OneClassSVM.predict
+    (-1 = outside) on the same shuffled folds, and its choice by the module doc's rule: the
+    share closest to ν, ties to the larger γ (the data here has such a tie at the best)."""
+    rng = np.random.default_rng(7)
+    z = rng.normal(0.0, 1.0, (40, 3))
+    nu, factors = 0.1, (0.05, 0.2, 0.5, 1.0, 2.0, 5.0, 20.0)
+    gamma, rows = choose_gamma(z, nu, factors, 5, seed=3)
+    folds = list(KFold(n_splits=5, shuffle=True, random_state=3).split(z))
+    want = []
+    for fac in factors:
+        g = fac / 3
+        out = sum(int(np.sum(OneClassSVM(gamma=g, nu=nu).fit(z[tr]).predict(z[va]) == -1))
+                  for tr, va in folds)
+        want.append((g, out))
+    assert [(r["gamma"], r["heldout_outliers"]) for r in rows] == want
+    gap = [abs(out / 40 - nu) for _, out in want]
+    best = [g for (g, _), d in zip(want, gap, strict=True) if d == min(gap)]
+    assert len(best) > 1  # the case itself: a tie at the best share
+    assert gamma == max(best)
 
 
 # ------------------------------------------------------------------------- the report summary
