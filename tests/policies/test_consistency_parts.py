@@ -489,3 +489,9 @@ def test_the_one_class_svm_searches_and_fits_seeded_subsamples_at_scale(monkeypa
     ref = OneClassSVM(kernel="rbf", gamma=m.gamma, nu=0.1).fit(z[rng.choice(100, 60, False)])
     np.testing.assert_allclose(m.support_vectors, ref.support_vectors_)
     np.testing.assert_allclose(m.dual_coef, ref.dual_coef_[0])
+
+
+@pytest.mark.parametrize("cutoff", [0.5, 1.0, 1e-3])
+def test_any_positive_cutoff_is_accepted(cutoff: float) -> None:
+    """The cutoff is a positive number of robust σ; below 1 is strict, not invalid."""
+    assert FilterOptions(cutoff=cutoff).cutoff == cutoff
