@@ -66,7 +66,11 @@ MODULES: dict[str, Module] = {
     "bridge": Module(("drivers/reflex/bridge.py",),
                      ("tests/drivers/test_bridge.py", "tests/drivers/test_bridge_boundaries.py",
                       "tests/drivers/test_bridge_prediction.py",
-                      "tests/drivers/test_bridge_loop.py")),
+                      "tests/drivers/test_bridge_loop.py",
+                      "tests/drivers/test_bridge_per_finger.py",
+                      "tests/drivers/test_bridge_blocked.py",
+                      "tests/drivers/test_bridge_lead.py",
+                      "tests/drivers/test_bridge_lead_bounds.py")),
     # the supervisor's second line and the frozen-stream watchdog
     "tactile": Module(("cellctl/supervisor/tactile.py",),
                       ("tests/cellctl/test_tactile_watch.py", "tests/cellctl/test_supervisor.py",
@@ -212,11 +216,6 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
      "raises"),
     ("supervisor", "Supervisor.*", r'sender: str = "(XXunknownXX|UNKNOWN)"',
      "unused default: the command server always passes the sender"),
-    ("supervisor", "Supervisor.reset", r'self\.arm\.reset\(\), (None|)\)$',
-     "equivalent: call() falls back to the device's own deadline, the very one passed"),
-    ("supervisor", "Supervisor.reset", r'self\.call\((None|"XXarmXX"|"ARM"), self\.arm\.reset',
-     "log only: with the deadline given, the device name only labels a timeout's message, "
-     "which reset logs (arm_reset_failed) and does not raise"),
     ("supervisor", "Supervisor._second_line_stop",
      r'self\.call\((None|"XXhandXX"|"HAND"), self\.hand\.stop',
      "log only: with the deadline given, the device name only labels a timeout's message, "
@@ -224,6 +223,24 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
     ("supervisor", "Supervisor.stop", r'self\.state == "stopping" or self\._phase_state',
      "equivalent: right after a stop the state is stopping exactly when the phase was capture "
      "or predict (the machine's only stop transitions into stopping)"),
+    ("supervisor", "Supervisor.*",
+     r"_record_fault\(err, None\)$|_device_gone\(device, phase and self\.state\)",
+     "equivalent but for a race: the phase the runner names is the machine's state when it "
+     "faults (a phase's DeviceTimeout is the only fault that reaches the device-gone rewrite), "
+     "unless an operator's stop moves capture or predict to stopping in the one event-loop "
+     "step between the phase failing and the runner resuming; the record then names stopping "
+     "instead of the phase (a stop any sooner cancels the phase: no fault)"),
+    ("supervisor", "Supervisor._device_changed", r"if not alive or self\.state in ACTIVE_STATES",
+     "equivalent: a device can come back during a cycle only after it went away in it (a cycle "
+     "starts only with every device present); that loss faulted the cell before the presence "
+     "task, which awaits its listeners in order, reports the return, or found the cell already "
+     "halting, and a fault while halting returns at once"),
+    ("supervisor", "Supervisor.start", r'self\._send\("start", (expect=None)?\)$',
+     "equivalent: nothing moves the machine between start's last state check and its "
+     "transition: the lock it takes is held across a yield only by a transition that has "
+     "already switched the state (python-statemachine switches it before awaiting the "
+     "listeners; test_a_start_from_fault_overtaken_by_an_abort_while_the_arm_resets_is_refused "
+     "covers the one wait in between, the arm's reset)"),
     ("artifact", "write_model",
      r"indent=(None|3)|fh, sort_keys=True|indent=2, default=|sort_keys=(None|False)",
      "layout only: json.load reads the files the same; indentation and key order change how "
@@ -263,6 +280,24 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
      "equivalent: _settle does not read the sample; any index below 0 is 'none'; a reading "
      "at or above the ceiling (at least 5 counts) is above 1 too; the flags are only tested "
      "for truth"),
+    ("bridge", "CloseRun.__init__",
+     r"self\.(held_until = \[1\.0\]|touch_flex = \[1\.0\]|hold_finger = -2"
+     r"|progress_t = \[1\.0\]|prev_spt = \[1\.0\])",
+     "equivalent: set before anything reads them (a finger's hold time when it is held and "
+     "read only while it is; its flex at its first touch, read only once it touched; each "
+     "finger's progress time and last significant pressure on the second sample, before the "
+     "block check and the lead read them); any hold_finger below 0 is 'none'"),
+    ("bridge", "CloseRun.__init__", r"self\.lead = 1\.0",
+     "log only: the lead goes only to close_done's lead_ms, and a lead stop sets it"),
+    ("bridge", "CloseRun.step", r"hold = None",
+     "equivalent: the flag is only tested for truth"),
+    ("bridge", "CloseRun._lead_stop", r"best, best_ratio = -2, 0\.0",
+     "equivalent: any index below 0 is 'none'"),
+    ("bridge", "CloseRun._lead_stop", r"if rise < 0\.0:",
+     "equivalent: with no rise the lead adds nothing, and a significant pressure already at "
+     "its threshold stopped the close in the crossing check before"),
+    ("bridge", "CloseRun._lead_stop", r"if v <= self\.velocity\[k\]:",
+     "equivalent: at equal speeds either one is taken"),
     ("bridge", "CloseRun.step", r"flex\[k\] - pflex\[k\] >= 1e-6",
      "equivalent: a finger moving exactly 1e-6 rad in a sample is below any encoder's "
      "resolution"),
@@ -322,13 +357,35 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
      "equivalent: residual_filter's own n_jobs is None by default, as passed either way "
      "(cross_fit takes None as every core)"),
     ("consistency", "residual_filter",
-     r"np\.median\(comp\[keep\], (axis=None)?\)|comp\[keep\] \+ med|z = \(comp \+ med\)",
+     r"np\.median\((ref|comp\[keep\]), (axis=None)?\)|(ref|comp\[keep\]) \+ med"
+     r"|z = \(comp \+ med\)",
      "harmless: the ε-SVR fits a conditional median, so the out-of-fold residuals' medians "
      "sit within 0.1 robust σ of 0 in every component (measured on the planted "
      "400-demonstration set); subtracting, adding or pooling them moves a z by under 0.1 "
      "against a cutoff of 3"),
     ("consistency", "residual_filter", r"new = score < opt\.cutoff|d_out = score >= opt\.cutoff",
      "equivalent but at one value: a score of exactly the cutoff"),
+    ("consistency", "choose_gamma", r"OneClassSVM\(gamma=",
+     "equivalent: scikit-learn's OneClassSVM kernel defaults to 'rbf', the one passed"),
+    ("consistency", "fit_one_class", r"OneClassSVM\(gamma=",
+     "equivalent: scikit-learn's OneClassSVM kernel defaults to 'rbf', the one passed"),
+    ("consistency", "choose_gamma", r"decision_function\(z\[va\]\) <= 0\)",
+     "equivalent but at one value: a held-out decision of exactly 0"),
+    ("consistency", "choose_gamma", r'abs\(r\["heldout_share"\] \+ nu\)',
+     "harmless as measured: a ν-SVM's held-out outlier share sat at or above ν for every γ "
+     "tried (test_the_gamma_search_counts_held_out_outliers_as_scikit_learn_predicts_them's "
+     "data at ν 0.1 to 0.6), so the share closest to ν is also the smallest one"),
+    ("consistency", "fit_one_class",
+     r"np\.asarray\(m\.(support_vectors_|dual_coef_\[0\]), (dtype=None)?\)",
+     "equivalent: libsvm's support vectors and dual coefficients are float64 already"),
+    ("consistency", "consistency_filter", r"np\.asarray\((states|actions), (dtype=None)?\)",
+     "equivalent for what its callers pass: policies.train and bench_policy hand it float64 "
+     "arrays (canonical states and actions), which asarray keeps as they are"),
+    ("consistency", "consistency_filter",
+     r"\(g_d >= 0\)|\(g_s <= 0\)|if gd >= 0 else|if gs <= 0 else",
+     "equivalent but at one value: an SVM decision of exactly 0"),
+    ("consistency", "consistency_filter", r"zip\(g_d, g_s, (strict=(None|False))?\)",
+     "equivalent: g_D and g_S are decisions on the same rows, so zip's strictness never acts"),
     ("consistency", "residual_filter", r"\(g_s <= 0\)|elif g_s\[i\] <= 0:",
      "equivalent but at one value: a sparse-state score of exactly 0"),
     ("consistency", "Scaler.fit", r"np\.maximum\(2\.0, np\.abs\(mean\)\)",
@@ -358,10 +415,6 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
     ("consistency", "cross_fit", r"np\.where\(sd > 1e-12, sd, 2\.0\)",
      "equivalent: a column with sd ≤ 1e-12 standardises to a spread ≤ 1e-12 in either unit, "
      "which _fit_predict fits as a constant: its prediction is the column's mean (± 1e-12)"),
-    ("consistency", "_fit_predict",
-     r"if \(len\(y_tr\)\) or True else 0\.0|if len\(y_tr\) else 1\.0",
-     "unreachable: np.ptp of an empty target raises before the branch, so the fallback for "
-     "no training rows never runs"),
     ("consistency", "_rotations", r"det\[det == 0\] = (None|2\.0)|det\[det == 1\] = 1\.0",
      "equivalent: u and vt are orthogonal, so det(u vt) is ±1 and its sign never 0: the guard "
      "never acts (a 1 set to 1 changes nothing)"),
@@ -407,11 +460,6 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
     ("bridge", "CloseRun.abort", r"self\.reason, self\.finger, self\.phase = reason, [-+][12],",
      "unobservable: a close stopped before any sample ends in an error, never a CloseResult, "
      "so its finger is reported nowhere"),
-    ("folds", "grouped_folds", r"np\.zeros\(\(len\(groups\), 2\)\)",
-     "equivalent: GroupKFold reads only the number of rows of X, never its columns"),
-    ("folds", "grouped_subsample", r"if len\(uniq\) < max_groups",
-     "equivalent: with exactly max_groups demonstrations, drawing all of them without "
-     "replacement keeps every row in its order, as the shortcut does"),
     ("folds", "grouped_subsample", r"replace=None",
      "equivalent: None is as false as False for numpy's choice"),
     ("tactile", "TactileMonitor.__init__", r'float\("-INF"\)',
@@ -601,10 +649,27 @@ def _log_only(diff: str) -> bool:
     return True
 
 
+# Survivors whose reason depends on the line replaced as well as on its replacement (the same
+# added line is equivalent for one original and a bug for another): (module, function glob,
+# regex of the removed lines, regex of the added lines, reason).
+EXPLAINED_CHANGES: tuple[tuple[str, str, str, str, str], ...] = (
+    ("supervisor", "Supervisor.*", r"self\._(halting|starting) = False$",
+     r"self\._(halting|starting) = None$",
+     "equivalent: None is as false as False when the flag is cleared (it is only ever tested "
+     "for truth)"),
+)
+
+
 def _explain(module: str, function: str, diff: str) -> str:
     import fnmatch
     plus = "\n".join(line for line in diff.splitlines() if line.startswith("+")
                      and not line.startswith("+++"))
+    minus = "\n".join(line for line in diff.splitlines() if line.startswith("-")
+                      and not line.startswith("---"))
+    for mod, fn, rx_minus, rx_plus, why in EXPLAINED_CHANGES:
+        if (mod == module and fnmatch.fnmatch(function, fn) and re.search(rx_minus, minus, re.M)
+                and re.search(rx_plus, plus, re.M)):
+            return why
     for mod, fn, rx, why in EXPLAINED:
         if mod == module and fnmatch.fnmatch(function, fn) and re.search(rx, plus, re.M):
             return why

@@ -9,10 +9,26 @@ import asyncio
 import pytest
 
 from cellctl.core import aio
+from cellctl.core.clock import FakeClock
 from cellctl.core.errors import DeviceError
+from cellctl.health import Health
 from cellctl.supervisor import Supervisor
 from tests.cellctl.supervisor_fakes import Rig
 from tests.cellctl.test_supervisor import rig, settle, sup  # noqa: F401 (fixtures)
+
+
+def record_events(cell: Supervisor) -> list[tuple[str, str, dict[str, object]]]:
+    """Every (level, event, fields) the supervisor logs from now on, logged as before."""
+    emitted: list[tuple[str, str, dict[str, object]]] = []
+    emit = cell.emit
+
+    def record(level: str, event: str, **kw: object) -> None:
+        emitted.append((level, event, kw))
+        emit(level, event, **kw)
+
+    cell.emit = record  # type: ignore[method-assign]
+    return emitted
+
 
 # (gate verb, call index that hangs, phase, expected fault: error, device, timeout in s);
 # the config's deadlines are 5 s per device, capture_timeout 10 s; the home move from far
@@ -87,6 +103,39 @@ async def test_a_halt_gives_a_hung_stop_the_stop_deadline_not_the_devices(
     finally:  # a failing check must not leave the cell's teardown waiting on the stop
         never.set()
         await aio.wait_for(abort, 5)
+
+
+async def test_a_failed_stop_is_logged_naming_its_device_and_its_error(
+        rig: Rig, sup: Supervisor) -> None:  # noqa: F811
+    """The halt's log is where an operator learns which stop failed and why: the arm's stop
+    hung (its stop deadline's timeout, named by the arm), the hand's raised a bug of its own
+    (not a CellError: its repr, since it has no message). Both are logged, each once, and the
+    cell still aborts."""
+    emitted = record_events(sup)
+    async def broken_stop() -> None:
+        rig.hand.stops += 1
+        raise RuntimeError("the hand driver's socket is closed")
+
+    rig.hand.stop = broken_stop  # type: ignore[method-assign]
+    never = await _approach_with_a_held_arm_stop(rig, sup)
+    abort = asyncio.create_task(sup.abort())
+    try:
+        for _ in range(20):
+            await asyncio.sleep(0)
+        await sup.fake_clock.advance(sup.settings.supervisor.stop_deadline + 0.01)  # type: ignore[attr-defined]
+        assert await aio.wait_for(asyncio.shield(abort), 2) == "aborted"
+    finally:
+        never.set()
+        await aio.wait_for(abort, 5)
+    d = sup.settings.supervisor.stop_deadline
+    failed = sorted((kw["device"], kw["error"]) for level, event, kw in emitted
+                    if (level, event) == ("error", "stop_failed"))
+    assert failed == [
+        ("arm", f"the arm call took longer than {d:.1f} s; check the arm and its driver"),
+        ("hand", repr(RuntimeError("the hand driver's socket is closed"))),
+    ]
+    assert all(set(kw) == {"device", "error"} for level, event, kw in emitted
+               if event == "stop_failed")
 
 
 async def test_faults_arriving_while_the_first_halts_make_one_fault(
@@ -183,3 +232,41 @@ async def test_a_device_lost_mid_cycle_is_published_and_recorded(
     await asyncio.sleep(0.01)
     assert {"kind": "device", "device": "camera", "alive": True} in events
     assert sup.machine.all_devices_present
+
+
+class _Notes:
+    """systemd's notify socket, as Health writes to it."""
+
+    def __init__(self) -> None:
+        self.sent: list[str] = []
+
+    def notify(self, state: str) -> None:
+        self.sent.append(state)
+
+
+async def test_ready_goes_to_systemd_once_when_the_last_device_appears(rig: Rig) -> None:  # noqa: F811
+    """READY (Type=notify: systemd holds dependants until it) when every device is present,
+    not before, and once: a device lost and back later sends nothing more. A device back or
+    lost outside a cycle faults nothing."""
+    notes = _Notes()
+    cell = Supervisor(rig.config, None, rig.policy, clock=FakeClock(),
+                      health=Health(notes, env={}), **rig.kwargs())
+
+    async def present(device: str, alive: bool) -> None:
+        rig.presence.set(device, alive)
+        for _ in range(20):
+            await asyncio.sleep(0)
+
+    async with cell:
+        await present("camera", True)
+        await present("arm", True)
+        assert notes.sent == [] and not cell.machine.all_devices_present
+        await present("hand", True)
+        assert notes.sent == ["READY=1\nSTATUS=devices present"]
+        assert cell.machine.all_devices_present
+        await present("camera", False)
+        assert not cell.machine.all_devices_present
+        await present("camera", True)
+        await present("arm", True)  # no change: the presence reports none
+        assert notes.sent == ["READY=1\nSTATUS=devices present"]
+        assert cell.state == "idle" and cell.last_fault is None

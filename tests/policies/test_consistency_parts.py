@@ -13,7 +13,7 @@ from scipy.stats import median_abs_deviation
 from sklearn.compose import TransformedTargetRegressor
 from sklearn.model_selection import KFold
 from sklearn.preprocessing import StandardScaler
-from sklearn.svm import SVR
+from sklearn.svm import SVR, OneClassSVM
 
 import policies.consistency as pc
 from policies.consistency import (
@@ -27,6 +27,7 @@ from policies.consistency import (
     _cross_fit_approx,
     _fit_predict,
     _rotations,
+    choose_gamma,
     consistency_filter,
     cross_fit,
     fit_one_class,
@@ -219,6 +220,85 @@ def test_above_the_exact_limit_the_cross_fit_goes_approximate(monkeypatch) -> No
                                   _cross_fit_approx(x, y, keep, folds, 3.0, 0.2, seed=6))
 
 
+def test_a_fold_whose_training_rows_were_all_rejected_is_fitted_on_all_of_them() -> None:
+    """Only the rows of one fold kept: that fold has no kept training row (np.ptp of an empty
+    target raised here). It is fitted on all its training rows, still out-of-fold; the other
+    folds on their kept rows, as scikit-learn's reference does."""
+    n, n_folds, seed = 20, 4, 3
+    x, y = _planted(n, seed)
+    folds = list(KFold(n_splits=n_folds, shuffle=True, random_state=seed).split(x))
+    va0 = folds[0][1]
+    keep = np.zeros(n, dtype=bool)
+    keep[va0] = True
+    got = cross_fit(x, y, keep, n_folds, seed, c=3.0, gamma=0.2, n_jobs=1)
+    want = _reference(x, y, np.ones(n, dtype=bool), n_folds, seed, c=3.0, gamma=0.2)
+    rest = np.setdiff1d(np.arange(n), va0)  # every other fold trains on the kept rows: va0
+    for k in range(2):  # output 2 is constant: itself either way
+        m = TransformedTargetRegressor(SVR(kernel="rbf", C=3.0, gamma=0.2, epsilon=0.1),
+                                       transformer=StandardScaler())
+        want[rest, k] = m.fit(x[va0], y[va0, k]).predict(x[rest])
+    _assert_close(got, want, y)
+    # and the approximate path (every row a landmark) falls back the same way
+    approx = _cross_fit_approx(x, y, keep, folds, 3.0, 0.2, seed=seed)
+    assert np.all(np.isfinite(approx))
+    err = np.max(np.abs(approx - want), axis=0)
+    assert np.all(err[:2] < 0.05 * y.std(axis=0)[:2]), err
+
+
+@pytest.mark.parametrize(("n", "share", "seed"), [(3, 0.5, 1), (4, 1.0, 0), (5, 0.7, 4)])
+def test_a_handful_of_demonstrations_each_off_its_own_way_is_judged(
+        n: int, share: float, seed: int) -> None:
+    """3 to 5 demonstrations, most of them mistakes: a round rejects all of a fold's training
+    rows (the filter raised there). Now every one is scored and the verdict is the scores'."""
+    d, _ = make_demos(n, share, seed)
+    res = consistency_filter(d.states, d.actions)
+    assert res.scores is not None and res.cutoff is not None
+    assert np.all(np.isfinite(res.scores)) and np.all(np.isfinite(res.g_s))
+    np.testing.assert_array_equal(res.keep, (res.scores <= res.cutoff) | (res.g_s < 0))
+
+
+def test_a_round_that_rejects_every_demonstration_keeps_the_yardstick_of_all(
+        monkeypatch) -> None:
+    """Three rows, each far off in its own components: the first round rejects all three. The
+    next one measures against all rows again (the kept ones are none: a median of nothing is
+    NaN, and NaN > cutoff is False: all three were then reported kept), so the verdict stays
+    the first round's: against scipy's normal MAD of every row, all rejected."""
+    d, _ = make_demos(3, 0.0, 0)
+    comp = np.zeros((3, 11))
+    for i in range(3):
+        comp[i, i::3] = 100.0 * (i + 1)  # row i off in components i, i+3, i+6, i+9
+    monkeypatch.setattr(pc, "residual_components", lambda s, rel, pred: comp.copy())
+    res = consistency_filter(d.states, d.actions)
+    med = np.median(comp, axis=0)
+    scale = np.maximum(median_abs_deviation(comp, axis=0, scale="normal"), pc._SCALE_FLOOR)
+    want = np.sqrt(np.mean(((comp - med) / scale) ** 2, axis=1))
+    assert np.all(want > 3.0)  # the case itself: every row off
+    assert res.scores is not None
+    np.testing.assert_allclose(res.scores, want, rtol=1e-4)
+    assert res.rounds == [3, 3]
+    assert not np.any(res.keep & (res.g_s >= 0))  # none kept but as a state outlier
+
+
+def test_the_yardstick_is_the_kept_demonstrations_residuals(monkeypatch) -> None:
+    """Ten demonstrations, two of them 100 off in every component: the first round, judged by
+    all ten, rejects the two; the next measures against the eight kept only (the outliers
+    must not widen the yardstick they are judged by), and settles. The scale reported is
+    scipy's normal MAD of the eight, floored."""
+    d, _ = make_demos(10, 0.0, 0)
+    rng = np.random.default_rng(3)
+    comp = rng.normal(0.0, 2.0, (10, 11))
+    comp[[2, 7]] = 100.0
+    monkeypatch.setattr(pc, "residual_components", lambda s, rel, pred: comp.copy())
+    res = consistency_filter(d.states, d.actions)
+    inliers = np.setdiff1d(np.arange(10), [2, 7])
+    want = np.maximum(median_abs_deviation(comp[inliers], axis=0, scale="normal"),
+                      pc._SCALE_FLOOR)
+    every = np.maximum(median_abs_deviation(comp, axis=0, scale="normal"), pc._SCALE_FLOOR)
+    assert np.all(np.abs(every - want) > 0.05 * want)  # the case itself: the two widen it
+    assert res.scale is not None and res.rounds[0] == 2
+    np.testing.assert_allclose(res.scale, want, rtol=1e-4)
+
+
 # --------------------------------------------------------------------- the rotation repair
 
 
@@ -312,6 +392,54 @@ def test_the_residual_filters_state_model_is_drawn_from_the_seed(small) -> None:
     assert a.model_s.search != fit_one_class(s, 0.05, seed=0).search  # the seed shows here
 
 
+def test_a_state_model_passed_in_is_the_one_the_filter_uses(small) -> None:
+    """``state_model`` reuses an already fitted g_S (the residual filter's and eq. 3's): the
+    result carries that very model, and eq. 3 judges the state clause with its decisions."""
+    s, _ = canonical_states(small[0])
+    ms = fit_one_class(s, 0.3, seed=2)  # ν 0.3: not the one the filter would fit (0.05)
+    for method in ("residual", "eq3"):
+        res = consistency_filter(*small, FilterOptions(method=method), state_model=ms)
+        assert res.model_s is ms, method
+    np.testing.assert_array_equal(res.g_s, ms.decision(np.asarray(small[0], float)))
+
+
+def test_eq3_draws_both_svms_from_the_seed(small) -> None:
+    """eq. 3's g_D and g_S searches come from the option's seed (5 here), not a default."""
+    from policies.representation import demo_space
+
+    opt = FilterOptions(method="eq3", seed=5)
+    res = consistency_filter(*small, opt)
+    d = demo_space(np.asarray(small[0], float), small[1], opt.representation)
+    assert res.model_d is not None
+    assert res.model_d.search == fit_one_class(d, opt.nu_d, seed=5).search
+    assert res.model_d.search != fit_one_class(d, opt.nu_d, seed=0).search
+    s = np.asarray(small[0], float)
+    assert res.model_s.search == fit_one_class(s, opt.nu_s, seed=5).search
+    assert res.model_s.search != fit_one_class(s, opt.nu_s, seed=0).search
+
+
+def test_the_gamma_search_counts_held_out_outliers_as_scikit_learn_predicts_them() -> None:
+    """choose_gamma's held-out outlier counts against scikit-learn's own OneClassSVM.predict
+    (-1 = outside) on the same shuffled folds, and its choice by the module doc's rule: the
+    share closest to ν, ties to the larger γ (the data here has such a tie at the best)."""
+    rng = np.random.default_rng(7)
+    z = rng.normal(0.0, 1.0, (40, 3))
+    nu, factors = 0.1, (0.05, 0.2, 0.5, 1.0, 2.0, 5.0, 20.0)
+    gamma, rows = choose_gamma(z, nu, factors, 5, seed=3)
+    folds = list(KFold(n_splits=5, shuffle=True, random_state=3).split(z))
+    want = []
+    for fac in factors:
+        g = fac / 3
+        out = sum(int(np.sum(OneClassSVM(gamma=g, nu=nu).fit(z[tr]).predict(z[va]) == -1))
+                  for tr, va in folds)
+        want.append((g, out))
+    assert [(r["gamma"], r["heldout_outliers"]) for r in rows] == want
+    gap = [abs(out / 40 - nu) for _, out in want]
+    best = [g for (g, _), d in zip(want, gap, strict=True) if d == min(gap)]
+    assert len(best) > 1  # the case itself: a tie at the best share
+    assert gamma == max(best)
+
+
 # ------------------------------------------------------------------------- the report summary
 
 
@@ -361,3 +489,9 @@ def test_the_one_class_svm_searches_and_fits_seeded_subsamples_at_scale(monkeypa
     ref = OneClassSVM(kernel="rbf", gamma=m.gamma, nu=0.1).fit(z[rng.choice(100, 60, False)])
     np.testing.assert_allclose(m.support_vectors, ref.support_vectors_)
     np.testing.assert_allclose(m.dual_coef, ref.dual_coef_[0])
+
+
+@pytest.mark.parametrize("cutoff", [0.5, 1.0, 1e-3])
+def test_any_positive_cutoff_is_accepted(cutoff: float) -> None:
+    """The cutoff is a positive number of robust σ; below 1 is strict, not invalid."""
+    assert FilterOptions(cutoff=cutoff).cutoff == cutoff
