@@ -428,19 +428,19 @@ class CloseRun:
                     # pressure rose 8× faster than any sample before showed (104 on a late
                     # hand); waiting for a blocked one ran the close to its timeout (a miss)
                     return self._stop(s, "ceiling", self.hold_finger)
+            if self.cfg.threshold_lead > 0.0:  # only the lead reads them: off the hot path else
+                ps = self.prev_spt
+                for k in range(N_FINGERS):
+                    h = self.spt_rises[k]
+                    h.append((spt[k] - ps[k]) / dt)
+                    if len(h) > window:
+                        del h[0]
             prev[0], prev[1], prev[2] = mx[0], mx[1], mx[2]
         else:
             self.prev_max = [mx[0], mx[1], mx[2]]
-        ps = self.prev_spt
-        if prev is not None:
-            steps = s.seq - self.prev_seq
-            dts = (steps if steps > 0 else 1) * self.period
-            for k in range(N_FINGERS):
-                h = self.spt_rises[k]
-                h.append((spt[k] - ps[k]) / dts)
-                if len(h) > self.cfg.rise_window:
-                    del h[0]
-        ps[0], ps[1], ps[2] = spt[0], spt[1], spt[2]
+        if self.cfg.threshold_lead > 0.0:
+            ps = self.prev_spt
+            ps[0], ps[1], ps[2] = spt[0], spt[1], spt[2]
         self.prev_flex = flex
         self.prev_seq = s.seq
         if s.stamp - self.t0 >= self.cmd.timeout:
