@@ -168,7 +168,7 @@ class Scaler:
         return (np.asarray(x, dtype=float) - self.mean) / self.scale
 
     def inverse(self, z: Array) -> Array:
-        return np.asarray(z, dtype=float) * self.scale + self.mean
+        return z * self.scale + self.mean  # float whatever z is (a list, as JSON gives, too)
 
 
 @dataclass
@@ -199,7 +199,7 @@ def choose_gamma(z: Array, nu: float, factors: tuple[float, ...], n_folds: int,
         g = fac / dim
         out = 0
         for tr, va in folds:
-            m = OneClassSVM(kernel="rbf", gamma=g, nu=nu).fit(z[tr])
+            m = OneClassSVM(gamma=g, nu=nu).fit(z[tr])  # scikit-learn's default kernel: RBF
             out += int(np.sum(m.decision_function(z[va]) < 0))
         rows.append({"gamma": g, "heldout_outliers": out, "heldout_share": out / len(z)})
     best = min(rows, key=lambda r: (abs(r["heldout_share"] - nu), -r["gamma"]))
@@ -221,11 +221,10 @@ def fit_one_class(x: Array, nu: float, factors: tuple[float, ...] = GAMMA_FACTOR
     zs = z if len(z) <= SEARCH_MAX_ROWS else z[rng.choice(len(z), SEARCH_MAX_ROWS, False)]
     gamma, rows = choose_gamma(zs, nu, factors, n_folds, seed)
     zf = z if len(z) <= FIT_MAX_ROWS else z[rng.choice(len(z), FIT_MAX_ROWS, False)]
-    m = OneClassSVM(kernel="rbf", gamma=gamma, nu=nu).fit(zf)
-    return OneClassModel(
-        scaler, gamma, nu, np.asarray(m.support_vectors_, dtype=float),
-        np.asarray(m.dual_coef_[0], dtype=float), float(m.intercept_[0]), rows,
-    )
+    m = OneClassSVM(gamma=gamma, nu=nu).fit(zf)  # RBF
+    # libsvm's support vectors and dual coefficients are float64 arrays already
+    return OneClassModel(scaler, gamma, nu, m.support_vectors_, m.dual_coef_[0],
+                         float(m.intercept_[0]), rows)
 
 
 @dataclass
@@ -271,29 +270,31 @@ def consistency_filter(states: Array, actions: Array, options: FilterOptions | N
     """Find the consistent demonstrations (``options.method``, see the module doc).
     ``state_model`` reuses an already fitted g_S."""
     opt = options or FilterOptions()
+    if opt.method == "residual":  # it canonicalises (copies to float) the states and actions
+        return residual_filter(states, actions, opt, state_model)
     s = np.asarray(states, dtype=float)
-    if opt.method == "residual":
-        return residual_filter(s, np.asarray(actions, dtype=float), opt, state_model)
     d = demo_space(s, actions, opt.representation)
     md = fit_one_class(d, opt.nu_d, opt.gamma_factors, opt.n_folds, opt.seed)
     ms = state_model or fit_one_class(s, opt.nu_s, opt.gamma_factors, opt.n_folds, opt.seed)
     g_d = md.decision(d)
     g_s = ms.decision(s)
-    keep = (g_d > 0) | (g_s < 0)
-    reasons = [KEPT_INLIER if gd > 0 else (KEPT_STATE_OUTLIER if gs < 0 else REJECTED)
-               for gd, gs in zip(g_d, g_s, strict=True)]
+    inlier, state_outlier = g_d > 0, g_s < 0
+    keep = inlier | state_outlier
+    reasons = np.where(inlier, KEPT_INLIER,
+                       np.where(state_outlier, KEPT_STATE_OUTLIER, REJECTED)).tolist()
     return FilterResult(keep, reasons, g_d, g_s, md, ms, opt.representation)
 
 
 # --------------------------------------------------------------------------- residual test
 
 
-def _rotations(d: Array) -> Array:
-    """(n, 3, 3) nearest proper rotations to rows of [d1 d2 d3] (columns [d2 d3 d1])."""
-    m = np.stack([d[:, 3:6], d[:, 6:9], d[:, 0:3]], axis=2)
+def _rotations(rel: Array) -> Array:
+    """(n, 3, 3) nearest proper rotations to the grasp frames [d1 d2 d3] of object-relative
+    actions (columns 3:12), as matrices of columns [d2 d3 d1]."""
+    m = np.stack([rel[:, 6:9], rel[:, 9:12], rel[:, 3:6]], axis=2)
     u, _, vt = np.linalg.svd(m)
+    # u and vt are orthogonal: det(u vt) is ±1, never 0; a reflection flips the last axis
     det = np.sign(np.linalg.det(u @ vt))
-    det[det == 0] = 1.0
     u[:, :, 2] *= det[:, None]
     return np.asarray(u @ vt)
 
@@ -305,15 +306,15 @@ def residual_components(states: Array, rel: Array, rel_pred: Array) -> Array:
     e = rel - rel_pred
     pos = np.column_stack([e[:, 0] * np.maximum(s[:, 4], 1.0),  # fractions of l back to mm
                            e[:, 1] * np.maximum(s[:, 5], 1.0), e[:, 2]])
-    rd, rp = _rotations(rel[:, 3:12]), _rotations(rel_pred[:, 3:12])
+    rd, rp = _rotations(rel), _rotations(rel_pred)
     rot = Rotation.from_matrix(np.einsum("nji,njk->nik", rp, rd)).as_rotvec()
-    return np.column_stack([pos, rot, e[:, 12:14], e[:, 14:17]])
+    return np.column_stack([pos, rot, e[:, 12:]])  # f, pre and the three pressures
 
 
 def _fit_predict(x_tr: Array, y_tr: Array, x_va: Array, c: float, gamma: float) -> Array:
     if np.ptp(y_tr) <= 1e-12:
         return np.full(len(x_va), float(y_tr[0]))
-    m = SVR(kernel="rbf", C=c, gamma=gamma, epsilon=0.1).fit(x_tr, y_tr)
+    m = SVR(C=c, gamma=gamma, epsilon=0.1).fit(x_tr, y_tr)  # RBF, scikit-learn's default
     return np.asarray(m.predict(x_va))
 
 

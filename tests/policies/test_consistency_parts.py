@@ -308,7 +308,8 @@ def test_a_reflected_frame_is_repaired_to_a_proper_rotation() -> None:
     right = np.array([0, 0, -1, 1, 0, 0, 0, -1, 0], dtype=float)  # d1, d2, d3: top-down
     left = right.copy()
     left[0:3] *= -1  # d1 flipped
-    r = _rotations(np.vstack([right, left]))
+    pad = np.zeros(3), np.zeros(5)  # the grasp frame is columns 3:12 of a relative action
+    r = _rotations(np.vstack([np.concatenate([pad[0], f, pad[1]]) for f in (right, left)]))
     for m in r:
         np.testing.assert_allclose(m @ m.T, np.eye(3), atol=1e-12)
         assert np.linalg.det(m) == pytest.approx(1.0)
