@@ -326,87 +326,33 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
      r'None), self\.latest\)|run\.abort\("stopped", None\)',
      "unobservable: the caller went away (cancelled), so nobody reads the result's reason or "
      "last sample; the hand is stopped either way"),
-    ("consistency", "*", r"d\[:, 6:10\]|rel(_pred)?\[:, 3:13\]|e\[:, 14:18\]",
-     "equivalent: numpy slicing stops at the array's end (9 and 17 columns)"),
     ("consistency", "residual_components", r'np\.einsum\("NJI,NJK->NIK"',
      "equivalent: einsum's subscripts are arbitrary letters"),
-    ("consistency", "residual_components", r"np\.maximum\(s\[:, [45]\], 2\.0\)",
-     "harmless: a lettuce is tens of mm long and wide; the floor only guards against a zero"),
     ("consistency", "_rotations", r"u\[:, :, 2\] /= det",
      "equivalent: det is ±1 there, so dividing by it is multiplying"),
-    ("consistency", "_fit_predict", r"SVR\(C=c|epsilon=0\.1\)|gamma=gamma, \)",
-     "equivalent: scikit-learn's SVR defaults are kernel='rbf' and epsilon=0.1, the values "
-     "passed"),
-    ("consistency", "_fit_predict", r"np\.ptp\(y_tr\) < 1e-12",
-     "equivalent: a spread of exactly 1e-12 fits to the same constant either way"),
+    ("consistency", "_fit_predict", r"SVR\(C=c, gamma=gamma, \)",
+     "equivalent: scikit-learn's SVR default epsilon is 0.1, the value passed"),
     ("consistency", "cross_fit", r">= CROSS_FIT_EXACT_MAX|sd >= 1e-12",
      "equivalent but at one value: exactly 2,500 training rows (either solver then), a spread "
      "of exactly 1e-12"),
-    ("consistency", "Scaler.fit", r"np\.where\(sd >= 1e-12 \* np\.maximum",
-     "equivalent but at one value: a spread of exactly 1e-12 of the column's size"),
-    ("consistency", "cross_fit", r"outs = Parallel\(",
-     "harmless: how many workers, threads or processes, compute the per-output fits: the "
-     "same deterministic libsvm fits, the same predictions"),
     ("consistency", "cross_fit", r"zip\(jobs, outs, (strict=(None|False))?\)",
      "equivalent: joblib returns one prediction per job, so zip's strictness never acts"),
     ("consistency", "residual_filter", r"^\+\s+(score|z|scale) = None$",
      "equivalent: overwritten in the first round, and FilterOptions requires one at least "
      "(iterations >= 1)"),
-    ("consistency", "residual_filter",
-     r"cross_fit\(x, rel, keep, opt\.n_folds, opt\.seed, opt\.residual_c, gamma, (None)?\)",
-     "equivalent: residual_filter's own n_jobs is None by default, as passed either way "
-     "(cross_fit takes None as every core)"),
-    ("consistency", "residual_filter",
-     r"np\.median\((ref|comp\[keep\]), (axis=None)?\)|(ref|comp\[keep\]) \+ med"
-     r"|z = \(comp \+ med\)",
-     "harmless: the ε-SVR fits a conditional median, so the out-of-fold residuals' medians "
-     "sit within 0.1 robust σ of 0 in every component (measured on the planted "
-     "400-demonstration set); subtracting, adding or pooling them moves a z by under 0.1 "
-     "against a cutoff of 3"),
-    ("consistency", "residual_filter", r"new = score < opt\.cutoff|d_out = score >= opt\.cutoff",
-     "equivalent but at one value: a score of exactly the cutoff"),
-    ("consistency", "choose_gamma", r"OneClassSVM\(gamma=",
-     "equivalent: scikit-learn's OneClassSVM kernel defaults to 'rbf', the one passed"),
-    ("consistency", "fit_one_class", r"OneClassSVM\(gamma=",
-     "equivalent: scikit-learn's OneClassSVM kernel defaults to 'rbf', the one passed"),
     ("consistency", "choose_gamma", r"decision_function\(z\[va\]\) <= 0\)",
      "equivalent but at one value: a held-out decision of exactly 0"),
     ("consistency", "choose_gamma", r'abs\(r\["heldout_share"\] \+ nu\)',
      "harmless as measured: a ν-SVM's held-out outlier share sat at or above ν for every γ "
      "tried (test_the_gamma_search_counts_held_out_outliers_as_scikit_learn_predicts_them's "
      "data at ν 0.1 to 0.6), so the share closest to ν is also the smallest one"),
-    ("consistency", "fit_one_class",
-     r"np\.asarray\(m\.(support_vectors_|dual_coef_\[0\]), (dtype=None)?\)",
-     "equivalent: libsvm's support vectors and dual coefficients are float64 already"),
-    ("consistency", "consistency_filter", r"np\.asarray\((states|actions), (dtype=None)?\)",
+    ("consistency", "consistency_filter", r"np\.asarray\(states, (dtype=None)?\)",
      "equivalent for what its callers pass: policies.train and bench_policy hand it float64 "
      "arrays (canonical states and actions), which asarray keeps as they are"),
-    ("consistency", "consistency_filter",
-     r"\(g_d >= 0\)|\(g_s <= 0\)|if gd >= 0 else|if gs <= 0 else",
-     "equivalent but at one value: an SVM decision of exactly 0"),
-    ("consistency", "consistency_filter", r"zip\(g_d, g_s, (strict=(None|False))?\)",
-     "equivalent: g_D and g_S are decisions on the same rows, so zip's strictness never acts"),
-    ("consistency", "residual_filter", r"\(g_s <= 0\)|elif g_s\[i\] <= 0:",
-     "equivalent but at one value: a sparse-state score of exactly 0"),
-    ("consistency", "Scaler.fit", r"np\.maximum\(2\.0, np\.abs\(mean\)\)",
-     "harmless: a floor of 1e-12 or 2e-12 of a column's size: both far above float rounding "
-     "(2e-16 of it) and far below any spread a sensor or a teacher makes"),
-    ("consistency", "Scaler.fit_robust", r"tiny = 1e-12 \* np\.maximum\(2\.0, np\.abs\(med\)\)",
-     "harmless: a floor of 1e-12 or 2e-12 of a column's size: both far above float rounding "
-     "(2e-16 of it) and far below any spread a sensor or a teacher makes"),
-    ("consistency", "Scaler.fit_robust", r"np\.where\(mad >= tiny|np\.where\(sd >= tiny",
-     "equivalent but at one value: a spread of exactly 1e-12 of the column's size"),
     ("consistency", "fit_one_class", r"rng\.choice\(len\(z\), (SEARCH|FIT)_MAX_ROWS, None\)",
      "equivalent: None is as false as False for numpy's choice (no replacement)"),
     ("consistency", "fit_one_class", r"seed: int = 1\)",
      "harmless: a default seed of 0 or 1; the filter always passes its option's seed"),
-    ("consistency", "fit_one_class", r"len\(z\) < (SEARCH|FIT)_MAX_ROWS",
-     "equivalent but at one value: exactly that many rows, drawn all (in another order)"),
-    ("consistency", "Scaler.inverse", r"np\.asarray\(z, (dtype=None)?\)",
-     "equivalent: the product with the float scale is float whatever z's dtype"),
-    ("consistency", "FilterResult.summary", r"^\+\s+(strict=(None|False))?\)\)\}\)$",
-     "equivalent: the robust scale has one entry per component by construction (z's "
-     "columns), so zip's strictness never acts"),
     ("consistency", "_cross_fit_approx", r"0\.1, CROSS_FIT_LANDMARKS, 40, \)$",
      "harmless: the landmark draw stays seeded (fit_approx's default, 0), so the filter stays "
      "deterministic; only the option's seed no longer moves the landmarks (the folds it does)"),
@@ -415,9 +361,6 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
     ("consistency", "cross_fit", r"np\.where\(sd > 1e-12, sd, 2\.0\)",
      "equivalent: a column with sd ≤ 1e-12 standardises to a spread ≤ 1e-12 in either unit, "
      "which _fit_predict fits as a constant: its prediction is the column's mean (± 1e-12)"),
-    ("consistency", "_rotations", r"det\[det == 0\] = (None|2\.0)|det\[det == 1\] = 1\.0",
-     "equivalent: u and vt are orthogonal, so det(u vt) is ±1 and its sign never 0: the guard "
-     "never acts (a 1 set to 1 changes nothing)"),
     ("artifact", "write_model", r"^\+\s+old = \"\"$",
      "equivalent: the exception is raised again right after, so nothing reads it"),
     ("bridge", "Bridge._watch_stall", r"if self\._run is not run:",

@@ -213,18 +213,25 @@ def test_precision_and_recall_by_hand(rejected: list[int], bad: list[int],
     assert got == pytest.approx(expected)
 
 
-def test_position_residuals_go_back_to_mm_along_length_and_width() -> None:
+@pytest.mark.parametrize(("length", "width", "along", "across"), [
+    (200.0, 100.0, 20.0, 10.0),
+    (1.5, 1.25, 0.15, 0.125),  # a tiny object (under 2 mm) still in its own size
+    (0.5, 0.0, 0.1, 0.1),  # under 1 mm (a zero width): per mm, never a zero
+])
+def test_position_residuals_go_back_to_mm_along_length_and_width(
+        length: float, width: float, along: float, across: float) -> None:
     """The relative position error is in fractions of the object's length (x) and width (y):
-    0.1 of a 200 mm long, 100 mm wide object is 20 mm along and 10 mm across."""
+    0.1 of a 200 mm long, 100 mm wide object is 20 mm along and 10 mm across; the length and
+    width are floored at 1 mm, as relative_actions divides by them."""
     s = np.zeros((1, 12))
-    s[0, 4], s[0, 5] = 200.0, 100.0  # l, w (canonical state columns)
+    s[0, 4], s[0, 5] = length, width  # l, w (canonical state columns)
     rel = np.zeros((1, 17))
     rel[0, 3:12] = [0, 0, -1, 1, 0, 0, 0, -1, 0]  # a proper top-down frame
     pred = rel.copy()
     rel[0, 0:3] = [0.1, 0.1, 5.0]
     rel[0, 12:17] = [0.5, 0.25, 2.0, 3.0, 4.0]
     r = residual_components(s, rel, pred)
-    np.testing.assert_allclose(r[0], [20.0, 10.0, 5.0, 0, 0, 0, 0.5, 0.25, 2.0, 3.0, 4.0],
+    np.testing.assert_allclose(r[0], [along, across, 5.0, 0, 0, 0, 0.5, 0.25, 2.0, 3.0, 4.0],
                                atol=1e-9)
 
 

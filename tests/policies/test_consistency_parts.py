@@ -6,6 +6,9 @@ demonstration (where a ``max(1, n)`` guard and a ``max(2, n)`` one part)."""
 
 from __future__ import annotations
 
+import threading
+
+import joblib
 import numpy as np
 import pytest
 from scipy.spatial.distance import cdist
@@ -19,7 +22,9 @@ import policies.consistency as pc
 from policies.consistency import (
     CROSS_FIT_EXACT_MAX,
     KEPT_INLIER,
+    KEPT_STATE_OUTLIER,
     REJECTED,
+    REJECTED_RESIDUAL,
     FilterOptions,
     FilterResult,
     OneClassModel,
@@ -32,6 +37,7 @@ from policies.consistency import (
     cross_fit,
     fit_one_class,
     precision_recall,
+    residual_filter,
     sparse_states,
 )
 from policies.representation import canonical_states
@@ -101,6 +107,35 @@ def test_the_robust_scaler_falls_back_to_sigma_then_to_one() -> None:
                                         rel=1e-5)
 
 
+@pytest.mark.parametrize(("half", "want"), [
+    (1e-12, 1.0),  # a spread of exactly 1e-12: rounding, not signal
+    (1.5e-12, 1.5e-12),  # above the floor (and below twice it): divided by
+])
+def test_the_scalers_floor_is_1e_12_of_a_column_no_larger_than_1(half: float, want: float
+                                                                 ) -> None:
+    x = np.array([[-half], [half]])
+    assert float(np.std(x)) == half and float(np.mean(x)) == 0.0  # numpy by hand: the case
+    assert Scaler.fit(x).scale[0] == want
+
+
+@pytest.mark.parametrize(("column", "want"), [
+    # a normal MAD (1.4826 · the median distance) of exactly 1e-12, σ below it: unit scale
+    ([-6.744907594765952e-13, 0.0, 6.744907594765952e-13], 1.0),
+    # a normal MAD of 1.5e-12, above the floor and below twice it: the MAD
+    ([-1.011736139214893e-12, 0.0, 1.011736139214893e-12], 1.5e-12),
+    # MAD 0 and a σ of exactly 1e-12: unit scale
+    ([0.0, 0.0, 0.0, 1.5811388300841897e-12, -1.5811388300841897e-12], 1.0),
+])
+def test_the_robust_scalers_floor_is_1e_12_of_a_column_no_larger_than_1(
+        column: list[float], want: float) -> None:
+    x = np.array(column)[:, None]
+    med = float(np.median(x))
+    mad, sd = 1.4826 * float(np.median(np.abs(x - med))), float(np.std(x))
+    assert med == 0.0 and ((mad in (1e-12, 1.5e-12) and sd < 1e-12)  # numpy by hand: the case
+                           or (mad == 0.0 and sd == 1e-12))
+    assert Scaler.fit_robust(x).scale[0] == want
+
+
 # ------------------------------------------------------------------------------ the cross-fit
 
 
@@ -165,9 +200,62 @@ def test_cross_fit_draws_its_folds_from_the_seed() -> None:
     assert not np.allclose(a, other)
 
 
+def _fits_off_the_calling_thread(monkeypatch, at_once: int = 0) -> list[bool]:
+    """Per ε-SVR fit of the cross-fit, whether it ran in another thread of this process (a
+    fit in another process is not recorded: the spy cannot be sent there); the first
+    ``at_once`` fits wait for each other, so that many must run at the same time."""
+    calls: list[bool] = []
+    lock = threading.Lock()
+    together = threading.Barrier(at_once, timeout=20) if at_once else None
+    real = pc._fit_predict
+
+    def spy(*args):  # type: ignore[no-untyped-def]
+        with lock:
+            calls.append(threading.current_thread() is not threading.main_thread())
+            first = len(calls) <= at_once
+        if together is not None and first:
+            together.wait()
+        return real(*args)
+
+    monkeypatch.setattr(pc, "_fit_predict", spy)
+    return calls
+
+
+def test_the_cross_fit_fits_on_every_core_in_threads_by_default(monkeypatch) -> None:
+    """No n_jobs: every core (as joblib counts them), in threads of this process (libsvm
+    releases the GIL; nothing is copied to worker processes); the same predictions as one
+    job."""
+    cores = joblib.cpu_count()
+    if cores < 2:
+        pytest.skip("one core: every core is the calling thread")
+    x, y = _planted(40, 0)
+    keep = np.ones(40, dtype=bool)
+    one_job = cross_fit(x, y, keep, 5, 3, c=3.0, gamma=0.2, n_jobs=1)
+    n_fits = 5 * y.shape[1]
+    calls = _fits_off_the_calling_thread(monkeypatch, at_once=min(cores, n_fits))
+    got = cross_fit(x, y, keep, 5, 3, c=3.0, gamma=0.2)
+    assert calls == [True] * n_fits
+    np.testing.assert_array_equal(got, one_job)
+
+
+@pytest.mark.parametrize("caller", ["cross_fit", "residual_filter"])
+def test_one_job_fits_in_the_calling_thread(monkeypatch, caller: str) -> None:
+    """n_jobs=1 (a cell PC that must keep a core for the cell) is honoured by the cross-fit and
+    by the residual filter that calls it."""
+    calls = _fits_off_the_calling_thread(monkeypatch)
+    if caller == "cross_fit":
+        x, y = _planted(20, 1)
+        cross_fit(x, y, np.ones(20, dtype=bool), 4, 1, c=3.0, gamma=0.2, n_jobs=1)
+    else:
+        d, _ = make_demos(12, 0.0, 0)
+        residual_filter(d.states, d.actions, FilterOptions(iterations=1), n_jobs=1)
+    assert calls and not any(calls)
+
+
 @pytest.mark.parametrize(("y", "want"), [
     ([5.0, 5.0, 5.0], 5.0),  # a constant target is its own prediction, not 0
     ([-2.0], -2.0),  # one training row (a fold left with one kept demonstration)
+    ([0.0, 1e-12], 0.0),  # a spread of exactly 1e-12: float noise, still a constant
 ])
 def test_a_constant_target_predicts_itself(y: list[float], want: float) -> None:
     x = np.arange(len(y), dtype=float)[:, None]
@@ -297,6 +385,46 @@ def test_the_yardstick_is_the_kept_demonstrations_residuals(monkeypatch) -> None
     assert np.all(np.abs(every - want) > 0.05 * want)  # the case itself: the two widen it
     assert res.scale is not None and res.rounds[0] == 2
     np.testing.assert_allclose(res.scale, want, rtol=1e-4)
+
+
+def test_each_component_is_measured_from_its_own_median(monkeypatch) -> None:
+    """z is each residual component's distance from that component's median, in its normal
+    MAD (floored), as the module doc defines it: with medians far apart (an offset per
+    component, where the cross-fit leaves them near 0) against scipy's, not a pooled median and
+    not a distance from 0."""
+    d, _ = make_demos(20, 0.0, 0)
+    rng = np.random.default_rng(4)
+    comp = rng.normal(np.linspace(-40.0, 40.0, 11), 2.0, (20, 11))
+    monkeypatch.setattr(pc, "residual_components", lambda s, rel, pred: comp.copy())
+    res = consistency_filter(d.states, d.actions)
+    med = np.median(comp, axis=0)
+    scale = np.maximum(median_abs_deviation(comp, axis=0, scale="normal"), pc._SCALE_FLOOR)
+    want = np.sqrt(np.mean(((comp - med) / scale) ** 2, axis=1))
+    assert np.all(want < 3.0)  # the case itself: every row kept, so the yardstick is all rows'
+    assert res.scores is not None and res.scale is not None
+    np.testing.assert_allclose(res.scale, scale, rtol=1e-4)
+    np.testing.assert_allclose(res.scores, want, rtol=1e-4)
+
+
+def test_the_residual_test_at_exactly_its_cutoff_and_at_a_sparse_state_score_of_zero(
+        monkeypatch) -> None:
+    """Ten demonstrations: seven exact, one exactly 2 robust σ off in every component (its score
+    is exactly the cutoff, 2: kept, rejection is above it), two 4 σ off — one whose state's
+    sparse score is exactly 0 (not sparse: rejected), one below 0 (kept as a state outlier)."""
+    d, _ = make_demos(10, 0.0, 0)
+    comp = np.zeros((10, 11))
+    comp[3] = 2.0 * pc._SCALE_FLOOR  # MAD 0 (seven rows exact): the floor is the scale
+    comp[[5, 7]] = 4.0 * pc._SCALE_FLOOR
+    g_s = np.ones(10)
+    g_s[5], g_s[7] = 0.0, -1.0
+    monkeypatch.setattr(pc, "residual_components", lambda s, rel, pred: comp.copy())
+    monkeypatch.setattr(pc, "sparse_states", lambda x, z_max: g_s.copy())
+    res = consistency_filter(d.states, d.actions, FilterOptions(cutoff=2.0))
+    assert res.scores is not None and res.scores[3] == 2.0  # the case itself, exactly
+    assert res.rounds == [2, 2]  # 5 and 7 rejected in each round, 3 never
+    assert list(res.keep) == [i != 5 for i in range(10)]
+    assert res.reasons[3] == KEPT_INLIER and res.reasons[7] == KEPT_STATE_OUTLIER
+    assert res.reasons[5].startswith(REJECTED_RESIDUAL)
 
 
 # --------------------------------------------------------------------- the rotation repair
@@ -464,6 +592,42 @@ def test_the_summary_counts_a_decision_of_exactly_zero_as_the_filter_does() -> N
     assert s["estimated_contamination"] == 0.75
 
 
+def test_a_summary_whose_scale_does_not_match_the_components_refuses() -> None:
+    """The report pairs each robust scale with its component's name: a scale of another length
+    (a result put together by hand) is an error, not a silently shortened table."""
+    res = _result([0.4], [0.3])
+    res.scale, res.cutoff = np.ones(10), 3.0
+    with pytest.raises(ValueError):
+        res.summary()
+    res.scale = np.ones(11)
+    assert list(res.summary()["robust_scale"].values()) == [1.0] * 11
+
+
+def _constant(dim: int, value: float) -> OneClassModel:
+    """A one-class model whose decision is exactly ``value`` everywhere (no support vectors)."""
+    return OneClassModel(Scaler(np.zeros(dim), np.ones(dim)), 1.0, 0.5, np.zeros((0, dim)),
+                         np.zeros(0), value)
+
+
+@pytest.mark.parametrize(("g_d", "g_s", "reason"), [
+    (0.0, 0.0, REJECTED),  # on g_D's boundary in a populated state region: not kept
+    (1.0, 0.0, KEPT_INLIER),  # inside g_D (a decision of 1, above 0)
+    (0.0, -1.0, KEPT_STATE_OUTLIER),
+    (1.0, -1.0, KEPT_INLIER),
+])
+def test_eq3_keeps_above_g_d_zero_or_below_g_s_zero(monkeypatch, g_d: float, g_s: float,
+                                                    reason: str) -> None:
+    """Eq. (3) at decisions of exactly 0: keep iff g_D > 0 or g_S < 0 (g_D a stand-in fitted
+    to nothing, g_S passed in)."""
+    d, _ = make_demos(12, 0.0, 0)
+    monkeypatch.setattr(pc, "fit_one_class", lambda x, *args: _constant(x.shape[1], g_d))
+    res = consistency_filter(d.states, d.actions, FilterOptions(method="eq3"),
+                             state_model=_constant(d.states.shape[1], g_s))
+    np.testing.assert_array_equal(res.g_d, g_d)
+    assert res.reasons == [reason] * 12
+    assert list(res.keep) == [reason != REJECTED] * 12
+
+
 def test_the_summary_of_no_demonstrations_estimates_no_contamination() -> None:
     s = _result([], []).summary()
     assert (s["n_kept"], s["n_rejected"], s["estimated_contamination"]) == (0, 0, 0.0)
@@ -490,6 +654,25 @@ def test_the_one_class_svm_searches_and_fits_seeded_subsamples_at_scale(monkeypa
     ref = OneClassSVM(kernel="rbf", gamma=m.gamma, nu=0.1).fit(z[rng.choice(100, 60, False)])
     np.testing.assert_allclose(m.support_vectors, ref.support_vectors_)
     np.testing.assert_allclose(m.dual_coef, ref.dual_coef_[0])
+
+
+def test_at_exactly_the_subsample_limits_every_row_is_used_in_its_order(monkeypatch) -> None:
+    """At exactly SEARCH_MAX_ROWS and FIT_MAX_ROWS rows (lowered to 40) nothing is drawn: the
+    search's held-out counts are scikit-learn's on the rows' own folds, and the fit is
+    scikit-learn's on the rows as given (support vectors in their order)."""
+    monkeypatch.setattr(pc, "SEARCH_MAX_ROWS", 40)
+    monkeypatch.setattr(pc, "FIT_MAX_ROWS", 40)
+    x = np.random.default_rng(8).normal(0, 1, (40, 3))
+    factors = (0.5, 2.0, 8.0)
+    m = fit_one_class(x, 0.1, factors, seed=3)
+    z = m.scaler.transform(x)
+    folds = list(KFold(n_splits=5, shuffle=True, random_state=3).split(z))
+    want = [sum(int(np.sum(OneClassSVM(gamma=f / 3, nu=0.1).fit(z[tr]).predict(z[va]) == -1))
+                for tr, va in folds) for f in factors]
+    assert [r["heldout_outliers"] for r in m.search] == want
+    ref = OneClassSVM(gamma=m.gamma, nu=0.1).fit(z)
+    np.testing.assert_array_equal(m.support_vectors, ref.support_vectors_)
+    np.testing.assert_array_equal(m.dual_coef, ref.dual_coef_[0])
 
 
 @pytest.mark.parametrize("cutoff", [0.5, 1.0, 1e-3])
