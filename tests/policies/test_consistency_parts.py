@@ -675,6 +675,38 @@ def test_at_exactly_the_subsample_limits_every_row_is_used_in_its_order(monkeypa
     np.testing.assert_array_equal(m.dual_coef, ref.dual_coef_[0])
 
 
+@pytest.mark.parametrize(("options", "field", "names"), [
+    ({"method": "median"}, "method", "one of ('residual', 'eq3'), got 'median'"),
+    ({"cutoff": 0.0}, "cutoff", "positive number of robust σ"),
+    ({"cutoff": float("inf")}, "cutoff", "positive number of robust σ"),
+    ({"iterations": 0}, "iterations", ">= 1"),
+    ({"residual_c": 0.0}, "residual_c", "residual_gamma_factor must be > 0"),
+    ({"residual_gamma_factor": 0.0}, "residual_c", "residual_gamma_factor must be > 0"),
+    ({"nu_d": 0.0}, "nu_d", "in (0, 1), got 0.0"),
+    ({"nu_s": 1.0}, "nu_s", "in (0, 1), got 1.0"),
+    ({"representation": "polar"}, "representation", "'raw', 'relative' or 'published'"),
+    ({"n_folds": 1}, "n_folds", ">= 2"),
+    ({"gamma_factors": ()}, "gamma_factors", "positive and non-empty"),
+    ({"gamma_factors": (0.0, 1.0)}, "gamma_factors", "positive and non-empty"),
+])
+def test_a_bad_option_is_refused_naming_the_field_and_what_it_must_be(
+        options: dict, field: str, names: str) -> None:
+    with pytest.raises(ValueError) as err:
+        FilterOptions(**options)
+    message = str(err.value)
+    assert message.startswith(f"FilterOptions.{field} ") and message.endswith(names), message
+
+
+@pytest.mark.parametrize("options", [
+    {"iterations": 1}, {"n_folds": 2}, {"residual_c": 0.5, "residual_gamma_factor": 0.5},
+    {"nu_d": 0.5, "nu_s": 0.999}, {"representation": "raw"}, {"representation": "relative"},
+    {"representation": "published"}, {"method": "eq3"}, {"gamma_factors": (0.5,)},
+])
+def test_the_smallest_and_every_named_option_is_accepted(options: dict) -> None:
+    opt = FilterOptions(**options)
+    assert all(getattr(opt, k) == v for k, v in options.items())
+
+
 @pytest.mark.parametrize("cutoff", [0.5, 1.0, 1e-3])
 def test_any_positive_cutoff_is_accepted(cutoff: float) -> None:
     """The cutoff is a positive number of robust σ; below 1 is strict, not invalid."""
