@@ -346,9 +346,6 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
      "harmless as measured: a ν-SVM's held-out outlier share sat at or above ν for every γ "
      "tried (test_the_gamma_search_counts_held_out_outliers_as_scikit_learn_predicts_them's "
      "data at ν 0.1 to 0.6), so the share closest to ν is also the smallest one"),
-    ("consistency", "consistency_filter", r"np\.asarray\(states, (dtype=None)?\)",
-     "equivalent for what its callers pass: policies.train and bench_policy hand it float64 "
-     "arrays (canonical states and actions), which asarray keeps as they are"),
     ("consistency", "fit_one_class", r"rng\.choice\(len\(z\), (SEARCH|FIT)_MAX_ROWS, None\)",
      "equivalent: None is as false as False for numpy's choice (no replacement)"),
     ("consistency", "fit_one_class", r"seed: int = 1\)",

@@ -628,6 +628,19 @@ def test_eq3_keeps_above_g_d_zero_or_below_g_s_zero(monkeypatch, g_d: float, g_s
     assert list(res.keep) == [reason != REJECTED] * 12
 
 
+def test_float32_states_are_judged_as_their_float64_values() -> None:
+    """Eq. 3 judges the states in float64: a float32 array (4-byte floats, as an image
+    pipeline may hand them) gets the decisions of its float64 copy, bit for bit (kept float32,
+    the robust scaler's median and MAD round to float32 and g_S moves by ~1e-7)."""
+    d, _ = make_demos(40, 0.1, 2)
+    s32 = d.states.astype(np.float32)
+    opt = FilterOptions(method="eq3")
+    got = consistency_filter(s32, d.actions, opt)
+    want = consistency_filter(s32.astype(np.float64), d.actions, opt)
+    np.testing.assert_array_equal(got.g_s, want.g_s)
+    np.testing.assert_array_equal(got.g_d, want.g_d)
+
+
 def test_the_summary_of_no_demonstrations_estimates_no_contamination() -> None:
     s = _result([], []).summary()
     assert (s["n_kept"], s["n_rejected"], s["estimated_contamination"]) == (0, 0, 0.0)
