@@ -348,6 +348,10 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
      "data at ν 0.1 to 0.6), so the share closest to ν is also the smallest one"),
     ("consistency", "fit_one_class", r"rng\.choice\(len\(z\), (SEARCH|FIT)_MAX_ROWS, None\)",
      "equivalent: None is as false as False for numpy's choice (no replacement)"),
+    ("consistency", "Scaler.transform", r"np\.asarray\(x, (dtype=None)?\) - self\.mean",
+     "equivalent: a scaler's mean and scale are float64 (fitted on the filter's and the "
+     "policy's float64 copies, or read from the model file), so the subtraction promotes any "
+     "input, ints, float32 or lists, to float64 as the copy does"),
     ("consistency", "fit_one_class", r"seed: int = 1\)",
      "harmless: a default seed of 0 or 1; the filter always passes its option's seed"),
     ("consistency", "_cross_fit_approx", r"0\.1, CROSS_FIT_LANDMARKS, 40, \)$",
@@ -710,12 +714,14 @@ _CAUGHT = {1: "killed", 3: "killed", -24: "timeout", 24: "timeout", 36: "timeout
 
 
 def resume_plan(mod: Module, old_works: Path | list[Path], keep: frozenset[str] = frozenset()
-                ) -> tuple[list[str], dict[str, int]]:
+                ) -> tuple[list[str], dict[str, int], set[str]]:
     """What to run to finish earlier, cut-short runs of ``mod`` whose scratch copies are
     ``old_works`` (a resume's own copy, then the run it resumed, and so on): the mutants none
     of them caught, the ones that survived (tests were added since) unless named in ``keep``,
     and every mutant of a function whose code changed since (mutmut's own per-function hashes
-    decide). Returns (names to run, statuses carried over from the earlier runs)."""
+    decide). Returns (names to run, statuses carried over from the earlier runs, the names in
+    ``keep`` that stay survivors unrun: a mutant of the current code whose function did not
+    change — an earlier run's name of a changed function may now be another mutant, or none)."""
     import fnmatch
 
     from mutmut.mutation.file_mutation import mutate_file_contents
@@ -723,6 +729,7 @@ def resume_plan(mod: Module, old_works: Path | list[Path], keep: frozenset[str] 
 
     works = [old_works] if isinstance(old_works, Path) else list(old_works)
     run: list[str] = []
+    kept: set[str] = set()
     carried: dict[str, int] = {}
     for f in mod.files:
         olds = []
@@ -754,10 +761,10 @@ def resume_plan(mod: Module, old_works: Path | list[Path], keep: frozenset[str] 
                 code = caught[0]
                 carried[_CAUGHT[code]] = carried.get(_CAUGHT[code], 0) + 1
             elif fn not in changed[0] and name in keep:
-                pass  # a survivor whose harmlessness is in its diff, which did not change
+                kept.add(name)  # a survivor whose harmlessness is in its diff, unchanged
             else:
                 run.append(name)
-    return run, carried
+    return run, carried, kept
 
 
 def run_declarations(name: str, mod: Module, res: ModuleResult, out: Path,
@@ -982,8 +989,8 @@ def main(argv: list[str] | None = None) -> int:
         carried: dict[str, int] = {}
         kept = _carried_survivors(a.carry, n)
         if a.resume:
-            todo, carried = resume_plan(mod, a.resume, frozenset(kept))
-            kept = {k: v for k, v in kept.items() if k not in todo}
+            todo, carried, unrun = resume_plan(mod, a.resume, frozenset(kept))
+            kept = {k: v for k, v in kept.items() if k in unrun}
             mod = Module(mod.files, mod.tests, tuple(todo), mod.forkserver)
         r = collect(n, mod, a.collect)
         for k, v in carried.items():
@@ -1005,8 +1012,8 @@ def main(argv: list[str] | None = None) -> int:
         # --carry: an earlier report's survivors that change only wording or logging, or
         # that a reason explains, stay survivors while their function is unchanged
         kept = _carried_survivors(a.carry, n)
-        todo, carried = resume_plan(mod, a.resume, frozenset(kept))
-        kept = {k: v for k, v in kept.items() if k not in todo}
+        todo, carried, unrun = resume_plan(mod, a.resume, frozenset(kept))
+        kept = {k: v for k, v in kept.items() if k in unrun}
         print(f"[mutation] {n}: {sum(carried.values())} caught before and unchanged, "
               f"{len(kept)} harmless or explained survivors carried, {len(todo)} to run",
               flush=True)
