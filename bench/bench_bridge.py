@@ -103,7 +103,7 @@ def bench_step(samples: list[TactileSample], reps: int) -> dict[str, tuple[float
     cfg = BridgeConfig(saturation=1e9, max_ceiling=1e4)
     times: dict[str, list[float]] = {"bridge": [], "naive numpy": [], "encode": []}
     for _ in range(reps):
-        run = CloseRun(cmd, cfg, None)
+        run = CloseRun(cmd, cfg, None, 0.025, 0.0, math.inf)  # the sim hand's figures
         naive = NaiveRun(cmd, cfg)
         pc = time.perf_counter_ns
         for s in samples:

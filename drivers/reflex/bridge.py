@@ -51,7 +51,6 @@ from cellctl.core.limits import SENSOR_FLOOR, TACTILE_SATURATION
 from drivers.base import Hand
 from drivers.messages import (
     N_FINGERS,
-    N_SENSORS,
     Ack,
     CloseCommand,
     CloseResult,
@@ -64,7 +63,7 @@ from drivers.reflex.tactile import SIGNIFICANT_FRACTION
 NONE, STOP, SET_VELOCITY, SET_POSITION = 0, 1, 2, 3
 
 # Close phases.
-PRECURL, CLOSING, SETTLING, DONE = 0, 1, 2, 3
+NOT_STARTED, PRECURL, CLOSING, SETTLING, DONE = -1, 0, 1, 2, 3
 
 
 
@@ -221,14 +220,14 @@ class CloseRun:
     """
 
     def __init__(self, cmd: CloseCommand, cfg: BridgeConfig, latest: TactileSample | None,
-                 period: float = 0.025, command_lag: float = 0.0,
-                 deceleration: float = math.inf) -> None:
+                 period: float, command_lag: float, deceleration: float) -> None:
         self.cmd = cmd
         self.cfg = cfg
         self.period = period
         self.command_lag = command_lag
-        # s of full-speed travel per rad/s of finger speed that the slow-down adds (v/2a)
-        self.decel_time = 0.0 if not math.isfinite(deceleration) else 0.5 / deceleration
+        # s of full-speed travel per rad/s of finger speed that the slow-down adds (v/2a; a
+        # hand that stops at once has an infinite deceleration: 0.5 / inf is 0)
+        self.decel_time = 0.5 / deceleration
         # s: from this sample to where a stop decided on the next one has taken effect
         self.latency = period + cfg.max_sample_age + command_lag
         self.max_lag = 0.0  # s: worst age of a sample when processed (bridge behind its hand)
@@ -240,10 +239,12 @@ class CloseRun:
         self.speed_cap = safe_speed(cfg.max_travel, self.latency, self.decel_time)
         self.speed = min(float(cmd.speed), self.speed_cap)
         self.final_speed = min(float(cmd.final_speed), self.speed)
-        self.phase = -1  # not started: the first sample issues the first command
-        self.t0 = 0.0
-        self.t_phase = 0.0
-        self.fast = [True] * N_FINGERS
+        # Attributes declared without a value are set before anything reads them (by the
+        # first sample, the close's start or its stop): a read before that raises instead of
+        # deciding on a made-up 0.
+        self.phase = NOT_STARTED  # the first sample issues the first command
+        self.t0: float  # s (sample time): the first sample's; the close's and the pre-curl's start
+        self.fast: list[bool]  # finger k still closes at full speed (set as the close starts)
         self.touched = [False] * N_FINGERS  # finger k has shown contact in this close
         # finger k stopped on its own (predicted past the ceiling while another finger had yet
         # to touch), and whether its stop has landed (its flex no longer moves)
@@ -267,7 +268,7 @@ class CloseRun:
         self.spt = [0.0] * N_FINGERS
         self.maxima = [0.0] * N_FINGERS
         # per sensor: its reading when the close started (its offset), for contact detection
-        self.base: list[list[float]] = [[0.0] * N_SENSORS for _ in range(N_FINGERS)]
+        self.base: list[list[float]]
         self.prev_max: list[float] | None = None
         self.prev_spt = [0.0] * N_FINGERS  # each finger's significant pressure last sample
         # per finger: its last rise_window one-sample rises of the significant pressure,
@@ -275,19 +276,21 @@ class CloseRun:
         # sensors enter and leave the top 30 %)
         self.spt_rises: list[list[float]] = [[] for _ in range(N_FINGERS)]
         self.lead = 0.0  # s: the lead of a threshold stop predicted ahead (for the log)
-        self.prev_flex = [0.0] * N_FINGERS
-        self.prev_seq = 0
+        self.prev_flex: list[float]  # the last sample's flex and seq
+        self.prev_seq: int
         # per finger: the last rise_window one-sample rises of its highest sensor, counts/s
         self.rises: list[list[float]] = [[] for _ in range(N_FINGERS)]
         self.lookahead = 0.0  # s: the stop latency of the last prediction (for the log)
         self.samples = 0
-        self.reason = ""
-        self.finger = -1
-        self.stop_sample: TactileSample | None = None
-        self.stop_spt = [0.0] * N_FINGERS
-        self.peak = [0.0] * N_FINGERS
+        self.reason = ""  # why the close stopped: "" until it does
+        # the stop: the finger that decided it (-1: none), its sample and significant
+        # pressures, the peak pressures while settling and how many samples to settle
+        self.finger: int
+        self.stop_sample: TactileSample
+        self.stop_spt: list[float]
+        self.peak: list[float]
         self.settled = 0
-        self.settle_n = cfg.settle_samples
+        self.settle_n: int
         self.result: CloseResult | None = None
         self.error: BaseException | None = None
         self.done = asyncio.Event()
@@ -305,23 +308,19 @@ class CloseRun:
         mx = self.maxima
         significant_pressure_rows(rows, spt, mx)
         if self.phase == SETTLING:
-            return self._settle(s)
+            return self._settle()
         if self.phase == DONE:
             return NONE
         self.samples += 1
-        if self.phase < 0:
-            self.t0 = self.t_phase = s.stamp
+        if self.phase == NOT_STARTED:
+            self.t0 = s.stamp
             cap = 0.5 * self.cfg.contact_level
-            self.base = [[v if v < cap else cap for v in row] for row in rows]
+            self.base = [[min(v, cap) for v in row] for row in rows]
         # --- stop decisions, in order of precedence (safety first)
         ceiling = self.ceiling
         thr = self.thr
-        hard = -1
-        hard_v = 0.0
-        for k in range(N_FINGERS):
-            if mx[k] >= ceiling and mx[k] > hard_v:
-                hard, hard_v = k, mx[k]
-        if hard >= 0:
+        hard = max(range(N_FINGERS), key=mx.__getitem__)  # ties: the lowest index
+        if mx[hard] >= ceiling:
             return self._stop(s, "ceiling", hard)
         # several fingers in one sample: report the one furthest past its own threshold
         # (ties: the lowest index)
@@ -335,8 +334,7 @@ class CloseRun:
             return self._stop(s, "threshold", best)
         if now is not None:
             age = now - s.stamp
-            if age > self.max_lag:
-                self.max_lag = age
+            self.max_lag = max(self.max_lag, age)
             if age > self.cfg.max_sample_age:
                 return self._stop(s, "behind", -1)
         flex = s.flex.tolist()
@@ -346,7 +344,7 @@ class CloseRun:
             # the hand samples every period whatever their arrival jitter (the ROS node's
             # hand_state comes in bursts after a /set_speed stall): time by sample count
             steps = s.seq - self.prev_seq
-            dt = (steps if steps > 0 else 1) * self.period
+            dt = max(steps, 1) * self.period
             window = self.cfg.rise_window
             pflex = self.prev_flex
             vel = self.velocity
@@ -380,9 +378,7 @@ class CloseRun:
                 if rate > 0.0:
                     # the finger's speed: as commanded or as seen (a slow-down may not have
                     # landed yet), whichever is faster
-                    v = (flex[k] - pflex[k]) / dt
-                    if vel[k] > v:
-                        v = vel[k]
+                    v = max((flex[k] - pflex[k]) / dt, vel[k])
                     la = self.latency + v * self.decel_time
                     if mx[k] + margin * rate * la >= ceiling:
                         self.lookahead = la
@@ -449,7 +445,7 @@ class CloseRun:
             self._set_velocity()
             return SET_VELOCITY
         # --- motion
-        if self.phase < 0:
+        if self.phase == NOT_STARTED:
             if self.precurl:
                 self.phase = PRECURL
                 return SET_POSITION
@@ -460,7 +456,7 @@ class CloseRun:
             if reached and self.cmd.flex_start is not None:
                 f0 = self.cmd.flex_start
                 reached = all(abs(f - f0) <= tol for f in flex)
-            if reached or s.stamp - self.t_phase >= self.cfg.precurl_timeout:
+            if reached or s.stamp - self.t0 >= self.cfg.precurl_timeout:
                 return self._start_closing(s)
             return NONE
         # CLOSING: a finger that touches drops to the final approach speed; the others close
@@ -505,9 +501,7 @@ class CloseRun:
             rise = ((spt[k] - ps[k]) / dt + sum(h)) / (len(h) + 1)
             if rise <= 0.0:
                 continue
-            if v < self.velocity[k]:
-                v = self.velocity[k]
-            lead = age + lag + v * self.decel_time
+            lead = age + lag + max(v, self.velocity[k]) * self.decel_time
             r = (spt[k] + rise * lead) / thr[k]
             if r >= 1.0 and r > best_ratio:
                 best, best_ratio = k, r
@@ -528,11 +522,10 @@ class CloseRun:
 
     def _start_closing(self, s: TactileSample) -> int:
         self.phase = CLOSING
-        self.t_phase = s.stamp
         rows = s.pressure.tolist()
         contact = s.contact.tolist()
-        for k in range(N_FINGERS):
-            self.fast[k] = not (self._touching(k, rows[k]) or any(contact[k]))
+        self.fast = [not (self._touching(k, rows[k]) or any(contact[k]))
+                     for k in range(N_FINGERS)]
         self._set_velocity()
         return SET_VELOCITY
 
@@ -546,8 +539,8 @@ class CloseRun:
         self.reason = reason
         self.finger = finger
         self.stop_sample = s
-        self.stop_spt[:] = self.spt
-        self.peak[:] = self.spt
+        self.stop_spt = list(self.spt)
+        self.peak = list(self.spt)
         self.phase = SETTLING
         # the fingers come to rest only after the hand's stop latency: watch that long too
         rest = self.command_lag + max(self.velocity) * 2.0 * self.decel_time
@@ -556,11 +549,10 @@ class CloseRun:
             self._finish()
         return STOP
 
-    def _settle(self, s: TactileSample) -> int:
+    def _settle(self) -> int:
         spt, peak = self.spt, self.peak
         for k in range(N_FINGERS):
-            if spt[k] > peak[k]:
-                peak[k] = spt[k]
+            peak[k] = max(peak[k], spt[k])
         self.settled += 1
         if self.settled >= self.settle_n:
             self._finish()
@@ -573,12 +565,9 @@ class CloseRun:
         if self.phase in (SETTLING, DONE):
             return False
         if latest is None:
-            self.reason, self.finger, self.phase = reason, -1, SETTLING
             self.fail(DeviceError("hand close stopped before any tactile sample arrived",
                                   device="hand", reason=reason))
             return True
-        if self.phase < 0:
-            self.samples = 0
         rows = latest.pressure.tolist()
         significant_pressure_rows(rows, self.spt, self.maxima)
         self._stop(latest, reason, -1)
@@ -586,14 +575,13 @@ class CloseRun:
 
     def _finish(self) -> None:
         s = self.stop_sample
-        assert s is not None
         over = np.maximum(np.asarray(self.stop_spt) - np.asarray(self.thr), 0.0)
         self.result = CloseResult(
             reason=self.reason, finger=self.finger, stamp=float(s.stamp), seq=int(s.seq),
             pressure=np.array(s.pressure, dtype=np.float32),
             spt=np.asarray(self.stop_spt, dtype=np.float64),
             flex=np.array(s.flex, dtype=np.float32),
-            overshoot=over.astype(np.float64),
+            overshoot=over,
             peak_after_stop=np.asarray(self.peak, dtype=np.float64),
             samples=self.samples,
         )
@@ -624,7 +612,9 @@ class Bridge:
         self.on_sample = on_sample
         self.on_result = on_result
         self.latest: TactileSample | None = None
-        self.last_sample_time = clock.now()
+        # s (bridge clock): the last sample's arrival, or the close's start if later: what the
+        # stall watchdog measures from (set by both before it runs)
+        self.last_sample_time: float
         self._run: CloseRun | None = None
         # every hand command goes through this lock so an outside stop can never be overtaken
         # by a velocity command the loop decided on just before

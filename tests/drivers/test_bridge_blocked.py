@@ -7,6 +7,7 @@ flex has not advanced by ``progress_step`` (0.01 rad) for 1/16 + 0.1 s."""
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -38,7 +39,7 @@ def _close(f1: list[float], f2: list[float], p1: list[float] | None = None,
     and 2 follow the flex lists (and finger 1 the pressures ``p1``), the last value held.
     Returns the run, the action of the last sample stepped and its seq."""
     r = CloseRun(CloseCommand(thresholds=np.full(3, 99.0), ceiling=100.0, timeout=5.0), CFG,
-                 None, PERIOD, 0.0)
+                 None, PERIOD, 0.0, math.inf)
     n = 160  # 5 s: the close's timeout
     act = 0
     for seq in range(n + 1):
@@ -93,7 +94,7 @@ def test_a_close_with_no_finger_held_still_times_out_when_a_finger_is_blocked() 
 
 def test_the_fingers_closing_on_keep_their_speed_after_the_hold() -> None:
     r = CloseRun(CloseCommand(thresholds=np.full(3, 99.0), ceiling=100.0, timeout=5.0), CFG,
-                 None, PERIOD, 0.0)
+                 None, PERIOD, 0.0, math.inf)
     assert r.step(_sample(0, (30.0, 0.0, 0.0), (0.0, 0.0, 0.0))) == SET_VELOCITY
     assert r.step(_sample(1, (50.0, 0.0, 0.0), (0.02, 0.05, 0.05))) == SET_VELOCITY
     assert r.velocity[0] == 0.0 and r.velocity[1] > 0.0 and r.velocity[2] > 0.0

@@ -10,6 +10,8 @@ pressure rises by r counts a sample is led by 3r counts."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -23,7 +25,7 @@ PERIOD = 1 / 32
 def _run(lead: float, thr: float = 60.0) -> CloseRun:
     cfg = BridgeConfig(max_sample_age=1 / 32, threshold_lead=lead)
     return CloseRun(CloseCommand(thresholds=np.full(3, thr), ceiling=100.0, timeout=5.0), cfg,
-                    None, PERIOD, 1 / 8)
+                    None, PERIOD, 1 / 8, math.inf)
 
 
 def _sample(seq: int, p0: float, flex0: float = 0.0, contact: bool = True) -> TactileSample:

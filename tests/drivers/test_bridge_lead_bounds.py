@@ -212,7 +212,7 @@ class _Progress:
     @classmethod
     def first_stop(cls, step: float) -> tuple[int, str]:
         r = CloseRun(CloseCommand(thresholds=np.full(3, 99.0), ceiling=100.0, timeout=1.0),
-                     cls.cfg, None, PERIOD, 0.0)
+                     cls.cfg, None, PERIOD, 0.0, math.inf)
         for seq in range(40):
             p = np.zeros((3, 9), np.float32)
             p[0, 4] = 30.0 if seq == 0 else 50.0

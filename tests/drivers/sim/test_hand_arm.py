@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -104,10 +106,10 @@ def test_injected_sensor_faults() -> None:
     # and the edge sees the fault for what it is: a saturated sensor counts as at the ceiling,
     # the close stops in that very sample, naming its finger
     run = CloseRun(CloseCommand(thresholds=np.full(3, 60.0), ceiling=100.0), BridgeConfig(),
-                   None)
+                   None, 0.025, 0.0, math.inf)
     assert run.step(s) == STOP and (run.reason, run.finger) == ("ceiling", 2)
     assert CloseRun(CloseCommand(thresholds=np.full(3, 60.0), ceiling=100.0), BridgeConfig(),
-                    None).step(ref) != STOP
+                    None, 0.025, 0.0, math.inf).step(ref) != STOP
 
 
 # --------------------------------------------------------------------------- arm
