@@ -610,6 +610,9 @@ def _changed_strings_only(diff: str) -> bool:
 
 _LOG_CALL = re.compile(r"(\b_?log\.(debug|info|warning|error|exception)|\.emit"
                        r"|getattr\(self\._log, \w+\))\(")
+# the function a call calls, when it is a logging one
+_LOG_FUNC = re.compile(r"(\b_?log\.(debug|info|warning|error|exception)|\.emit"
+                       r"|getattr\(self\._log, \w+\))$")
 
 
 def _log_only(diff: str) -> bool:
@@ -647,6 +650,46 @@ def _log_only(diff: str) -> bool:
         if not inside:
             return False
     return True
+
+
+def _log_only_in_source(diff: str, files: tuple[str, ...]) -> bool:
+    """The mutant changes one line that lies within a statement that is nothing but a logging
+    call (beyond the diff's context, which _log_only reads), or the condition of an ``if``
+    whose body is nothing but logging calls and that has no ``else``: it changes what or when
+    something is logged, not what the cell does. The line is found in the module's source by
+    the diff's unchanged lines around it (mutmut shows the function dedented) and read with
+    ``ast``."""
+    import ast
+
+    lines = [ln for ln in diff.splitlines() if not ln.startswith(("---", "+++", "@@"))]
+    minus = [i for i, ln in enumerate(lines) if ln.startswith("-")]
+    plus = [i for i, ln in enumerate(lines) if ln.startswith("+")]
+    if len(minus) != 1 or len(plus) != 1:
+        return False
+    header = re.sub(r"#.*$", "", lines[minus[0]][1:]).strip()
+    # the original lines (context and the removed one), stripped, and where the removed one is
+    orig = [ln[1:].strip() for ln in lines if not ln.startswith("+")]
+    at = [i for i, ln in enumerate(lines) if not ln.startswith("+")].index(minus[0])
+
+    def logs(st: ast.stmt, text: str) -> bool:
+        return (isinstance(st, ast.Expr) and isinstance(st.value, ast.Call)
+                and bool(_LOG_FUNC.search(ast.get_source_segment(text, st.value.func) or "")))
+
+    for rel in files:
+        text = (ROOT / rel).read_text(encoding="utf-8")
+        src = [ln.strip() for ln in text.splitlines()]
+        starts = [k for k in range(len(src) - len(orig) + 1) if src[k:k + len(orig)] == orig]
+        if len(starts) != 1:
+            continue
+        lineno = starts[0] + at + 1
+        for node in ast.walk(ast.parse(text)):
+            if (isinstance(node, ast.stmt) and logs(node, text)
+                    and node.lineno < lineno <= (node.end_lineno or 0)):
+                return True  # an argument line of the call (its first line is _log_only's)
+            if (isinstance(node, ast.If) and node.lineno == lineno
+                    and re.match(r"(el)?if .*:$", header)):
+                return not node.orelse and all(logs(st, text) for st in node.body)
+    return False
 
 
 # Survivors whose reason depends on the line replaced as well as on its replacement (the same
@@ -696,7 +739,8 @@ class ModuleResult:
         r = cls(m["module"], dict(m["mutmut"]), list(m["survivors"]),
                 list(m["declaration_mutants"]), float(m["seconds"]), bool(m.get("partial")))
         for sv in r.survivors:
-            sv["kind"] = ("log only" if _log_only(sv["diff"]) else
+            sv["kind"] = ("log only" if _log_only(sv["diff"])
+                          or _log_only_in_source(sv["diff"], MODULES[r.module].files) else
                           "message wording" if _changed_strings_only(sv["diff"])
                           else sv["status"])
             sv["why"] = _explain(r.module, sv["function"], sv["diff"])
@@ -755,7 +799,7 @@ def collect(name: str, mod: Module, work: Path) -> ModuleResult:
             diff = _mutmut(work, "show", mutant, timeout=300)
             diff = "\n".join(line for line in diff.splitlines() if not line.startswith("#"))
             fn = _function(mutant)
-            kind = ("log only" if _log_only(diff) else
+            kind = ("log only" if _log_only(diff) or _log_only_in_source(diff, mod.files) else
                     "message wording" if _changed_strings_only(diff) else status)
             res.survivors.append({"mutant": mutant, "status": status, "function": fn,
                                   "kind": kind, "why": _explain(name, fn, diff),

@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from bench.mutation import MODULES, ROOT, defined_functions
 
 
@@ -44,3 +46,58 @@ def test_a_reason_can_depend_on_the_line_replaced() -> None:
                     _diff("self._halting = True", "self._halting = None")) == ""
     assert _explain("bridge", "Supervisor.abort",
                     _diff("self._halting = False", "self._halting = None")) == ""
+
+
+def _source_diff(rel: str, line: str, replace: tuple[str, str]) -> str:
+    """A one-line mutant of ``rel`` as ``mutmut show`` prints it: the function dedented by a
+    method's 4 columns, 3 lines of context each side."""
+    src = (ROOT / rel).read_text(encoding="utf-8").splitlines()
+    k = [i for i, ln in enumerate(src) if ln.strip() == line]
+    assert len(k) == 1, line
+    i = k[0]
+    before, after = src[i - 3:i], src[i + 1:i + 4]
+    new = src[i].replace(*replace)
+    assert new != src[i]
+    return "\n".join([f"--- {rel}", f"+++ {rel}", "@@ -1,7 +1,7 @@",
+                      *(" " + ln[4:] for ln in before), "-" + src[i][4:], "+" + new[4:],
+                      *(" " + ln[4:] for ln in after)])
+
+
+BRIDGE = "drivers/reflex/bridge.py"
+
+
+@pytest.mark.parametrize(("line", "replace", "log_only"), [
+    # the condition of an if whose only statement logs: when it is logged
+    ("if failures == 1 or failures % 40 == 0:  # ~once a second, not 40 lines/s",
+     ("% 40", "% 41"), True),
+    ('if run.result.reason == "behind":', ("==", "!="), True),
+    # a line of a logging call beyond the diff's context (the call starts 4 lines above)
+    ('"hand.node.max_travel")', ("hand.node", "HAND.NODE"), True),
+    # an if whose body acts: a close that fails on a bad read
+    ("if run is not None and not run.stopped:", ("and not", "and"), False),
+    # a statement that is not a log call
+    ("failing_since = now", ("now", "None"), False),
+])
+def test_a_condition_or_an_argument_of_logging_alone_is_log_only(
+        line: str, replace: tuple[str, str], log_only: bool) -> None:
+    from bench.mutation import _log_only, _log_only_in_source
+
+    diff = _source_diff(BRIDGE, line, replace)
+    assert not _log_only(diff)  # beyond what the diff's own lines show
+    assert _log_only_in_source(diff, (BRIDGE,)) is log_only
+
+
+def test_a_logging_if_with_an_else_is_not_log_only(tmp_path: Path) -> None:
+    """Its condition also decides the else branch, which acts."""
+    from bench.mutation import _log_only_in_source
+
+    f = tmp_path / "m.py"
+    body = ["class C:", "    def f(self, n):", "        n += 1", "        if n == 1:",
+            "            self._log.error(\"failed\", n=n)", "{}", "        return n"]
+    diff = "\n".join(["--- m.py", "+++ m.py", "@@ -1,5 +1,5 @@", "     n += 1",
+                      "-    if n == 1:", "+    if n != 1:",
+                      "         self._log.error(\"failed\", n=n)"])
+    f.write_text("\n".join(body).format("        n = 0") + "\n")
+    assert _log_only_in_source(diff, (str(f),))  # no else: only when it logs
+    f.write_text("\n".join(body).format("        else:\n            n = 0") + "\n")
+    assert not _log_only_in_source(diff, (str(f),))
