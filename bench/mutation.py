@@ -264,22 +264,12 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
      "harmless: the previous model is removed after the new one is in place and synced; a "
      "removal that fails (only if someone changed its permissions meanwhile) raises instead "
      "of leaving the copy behind, the new model standing either way"),
-    ("bridge", "CloseRun.__init__",
-     r"self\.(phase = -2|t0 = (None|1\.0)|t_phase = (None|1\.0)|spt = \[1\.0\]"
-     r"|maxima = \[1\.0\]|base: .* = (None|\[\[1\.0\])|lookahead = 1\.0|settle_n = None"
-     r"|stop_spt = \[1\.0\]|peak = \[1\.0\]|reason = (None|\"XXXX\")|finger = (None|\+1|-2)"
-     r"|stop_sample: .* = \"\"|prev_flex = (None|\[1\.0\])|prev_seq = (None|1)"
-     r"|fast = \[False\])",
-     "equivalent: overwritten before anything reads it (the first sample sets the start "
-     "times, offsets, pressures, maxima and previous readings; the close's start sets every "
-     "finger's speed flag; a stop or an abort sets reason, finger, stop sample, pressures, "
-     "peak and settle count; lookahead goes only to the log); any phase below 0 is 'not "
-     "started'"),
-    ("bridge", "CloseRun.step",
-     r"self\._settle\(None\)|hard = -2|hard_v = 1\.0|best = -2|free = None|changed = None",
-     "equivalent: _settle does not read the sample; any index below 0 is 'none'; a reading "
-     "at or above the ceiling (at least 5 counts) is above 1 too; the flags are only tested "
-     "for truth"),
+    ("bridge", "CloseRun.__init__", r"self\.(spt|maxima) = \[1\.0\]",
+     "equivalent: overwritten before anything reads it (each sample's significant pressures "
+     "and maxima are computed into these lists in place, the first before any decision, and "
+     "an abort computes them from its last sample before its stop copies them)"),
+    ("bridge", "CloseRun.step", r"best = -2|free = None|changed = None",
+     "equivalent: any index below 0 is 'none'; the flags are only tested for truth"),
     ("bridge", "CloseRun.__init__",
      r"self\.(held_until = \[1\.0\]|touch_flex = \[1\.0\]|hold_finger = -2"
      r"|progress_t = \[1\.0\]|prev_spt = \[1\.0\])",
@@ -287,8 +277,9 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
      "read only while it is; its flex at its first touch, read only once it touched; each "
      "finger's progress time and last significant pressure on the second sample, before the "
      "block check and the lead read them); any hold_finger below 0 is 'none'"),
-    ("bridge", "CloseRun.__init__", r"self\.lead = 1\.0",
-     "log only: the lead goes only to close_done's lead_ms, and a lead stop sets it"),
+    ("bridge", "CloseRun.__init__", r"self\.(lead|lookahead) = 1\.0",
+     "log only: the lead and the look-ahead go only to close_done's lead_ms and "
+     "lookahead_ms (a lead stop sets the one, a ceiling prediction the other)"),
     ("bridge", "CloseRun.step", r"hold = None",
      "equivalent: the flag is only tested for truth"),
     ("bridge", "CloseRun._lead_stop", r"best, best_ratio = -2, 0\.0",
@@ -296,32 +287,17 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
     ("bridge", "CloseRun._lead_stop", r"if rise < 0\.0:",
      "equivalent: with no rise the lead adds nothing, and a significant pressure already at "
      "its threshold stopped the close in the crossing check before"),
-    ("bridge", "CloseRun._lead_stop", r"if v <= self\.velocity\[k\]:",
-     "equivalent: at equal speeds either one is taken"),
     ("bridge", "CloseRun.step", r"flex\[k\] - pflex\[k\] >= 1e-6",
      "equivalent: a finger moving exactly 1e-6 rad in a sample is below any encoder's "
      "resolution"),
-    ("bridge", "CloseRun._settle", r"spt\[k\] >= peak\[k\]",
-     "equivalent: at equal values the peak is the same"),
-    ("bridge", "CloseRun._start_closing", r"self\.t_phase = None",
-     "equivalent: the phase start is read only during the pre-curl, which has ended here"),
     ("bridge", "significant_pressure_rows", r"if m < 0\.0:",
      "equivalent: with a maximum of exactly 0 the loop averages the readings at or above 0, "
      "which are all 0: the same 0"),
-    ("bridge", "Bridge.__init__", r'log\.get\((None|"XXdrivers|"DRIVERS)',
-     "log only: the logger's name"),
-    ("bridge", "Bridge.__init__", r"self\.last_sample_time = None",
-     "equivalent: a close sets it before its stall watchdog reads it"),
-    ("bridge", "Bridge.run", r"failures (==|!=) [12] (or|and) failures [%/] 4[01] [=!]= [01]",
-     "log only: how often a run of failed reads is logged"),
     ("bridge", "Bridge.run", r"delivered = None",
      "equivalent: None is as false as False"),
     ("bridge", "Bridge.run", r"raise ValueError\(None\)",
      "message wording: the refused sample's reason reaches only the log and the failed "
      "close's message"),
-    ("bridge", "Bridge.close_until", r"if run\.speed <= float\(cmd\.speed\)|max_travelXX\"|"
-     r"HAND\.NODE\.MAX_TRAVEL|reason [!=]= \"(XXbehindXX|BEHIND|behind)\"",
-     "log only: whether the speed cap or a bridge behind its hand is logged, and the hint"),
     ("bridge", "Bridge.close_until", r'run\.abort\((None|"XXstoppedXX"|"STOPPED"|"stopped", '
      r'None), self\.latest\)|run\.abort\("stopped", None\)',
      "unobservable: the caller went away (cancelled), so nobody reads the result's reason or "
@@ -429,37 +405,19 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
     ("bridge", "Bridge._watch_stall", r"self\.cfg\.stall_timeout / 3",
      "harmless: the watchdog polls more often, so it trips at its timeout or sooner, never "
      "later"),
-    ("bridge", "CloseRun.__init__", r"(period: float = 1\.025|command_lag: float = 1\.0"
-     r"|deceleration: float = )",
-     "unused defaults: the bridge always passes the hand's period, lag and deceleration"),
-    ("bridge", "CloseRun.__init__", r"0\.0 if \(not math\.isfinite\(deceleration\)\) and False",
-     "equivalent: 0.5 / inf is 0.0, the value the guard gives"),
     ("bridge", "CloseRun.step", r"if rate >= 0\.0:",
      "equivalent: with no rise the prediction is the reading itself, which the hard check "
      "before it has already compared with the ceiling"),
     ("bridge", "CloseRun.step", r"if rate > 1\.0:",
      "harmless for integer sensor counts: a rise under 1 count/s adds under 0.1 count over "
      "any look-ahead the config allows, never lifting a reading ≤ ceiling − 1 to the ceiling"),
-    ("bridge", "CloseRun.step", r"if vel\[k\] >= v:",
-     "equivalent: at equal speeds either one is taken"),
-    ("bridge", "CloseRun.step", r"if age >= self\.max_lag:",
-     "equivalent: the running maximum is the same whether ties replace it"),
     ("bridge", "CloseRun.step", r"fast\[k\] = None",
      "equivalent: the flag is only tested for truth"),
-    ("bridge", "CloseRun.step", r"steps if steps > 1 else 1",
-     "equivalent: a one-step gap is one period either way"),
-    ("bridge", "CloseRun.step", r"\[v if v <= cap else cap",
-     "equivalent: at v == cap both branches give the same value"),
     ("bridge", "CloseRun._touching", r"zip\(row, base, (strict=(None|False))?\)",
      "equivalent: a finger's row and its baseline are always nine sensors long"),
     ("bridge", "CloseRun._finish",
-     r"(np\.(asarray|array)\((s\.pressure|self\.stop_spt|s\.flex|self\.peak), "
-     r"(dtype=None)?\)|over\.astype\(None\))",
-     "equivalent for the samples the backends make (float32, as TactileSample declares); "
-     "lists of Python floats become float64 by default"),
-    ("bridge", "CloseRun.abort", r"self\.reason, self\.finger, self\.phase = reason, [-+][12],",
-     "unobservable: a close stopped before any sample ends in an error, never a CloseResult, "
-     "so its finger is reported nowhere"),
+     r"np\.asarray\((self\.stop_spt|self\.peak), (dtype=None)?\)",
+     "equivalent: lists of Python floats become float64 by default, the dtype given"),
     ("folds", "grouped_subsample", r"replace=None",
      "equivalent: None is as false as False for numpy's choice"),
     ("tactile", "TactileMonitor.__init__", r'float\("-INF"\)',
@@ -608,8 +566,9 @@ def _changed_strings_only(diff: str) -> bool:
     return True
 
 
+# a logging call, or the lookup of a logger (its name labels the lines it logs)
 _LOG_CALL = re.compile(r"(\b_?log\.(debug|info|warning|error|exception)|\.emit"
-                       r"|getattr\(self\._log, \w+\))\(")
+                       r"|getattr\(self\._log, \w+\)|^\s*self\._log = log\.get)\(")
 # the function a call calls, when it is a logging one
 _LOG_FUNC = re.compile(r"(\b_?log\.(debug|info|warning|error|exception)|\.emit"
                        r"|getattr\(self\._log, \w+\))$")

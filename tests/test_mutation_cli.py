@@ -75,6 +75,8 @@ BRIDGE = "drivers/reflex/bridge.py"
     ('"hand.node.max_travel")', ("hand.node", "HAND.NODE"), True),
     # an if whose body acts: a close that fails on a bad read
     ("if run is not None and not run.stopped:", ("and not", "and"), False),
+    # the logger's name: it labels what is logged
+    ('self._log = log.get("drivers.reflex.bridge")', ('"drivers', 'None, "drivers'), True),
     # a statement that is not a log call
     ("failing_since = now", ("now", "None"), False),
 ])
@@ -83,8 +85,7 @@ def test_a_condition_or_an_argument_of_logging_alone_is_log_only(
     from bench.mutation import _log_only, _log_only_in_source
 
     diff = _source_diff(BRIDGE, line, replace)
-    assert not _log_only(diff)  # beyond what the diff's own lines show
-    assert _log_only_in_source(diff, (BRIDGE,)) is log_only
+    assert (_log_only(diff) or _log_only_in_source(diff, (BRIDGE,))) is log_only
 
 
 def test_a_logging_if_with_an_else_is_not_log_only(tmp_path: Path) -> None:

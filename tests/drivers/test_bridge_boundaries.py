@@ -17,8 +17,8 @@ from cellctl.core import aio
 from cellctl.core.clock import FakeClock
 from cellctl.core.errors import CommandRefused, ConfigError, DeviceError
 from cellctl.core.limits import TACTILE_SATURATION
-from drivers.messages import HandCommand
-from drivers.reflex.bridge import Bridge, BridgeConfig
+from drivers.messages import CloseCommand, HandCommand, TactileSample
+from drivers.reflex.bridge import STOP, Bridge, BridgeConfig, CloseRun
 from tests.drivers.node_fakes import ScriptedHand
 from tests.drivers.test_bridge import QUIET, cmd, run_close
 
@@ -445,3 +445,24 @@ async def test_a_failed_close_publishes_no_result() -> None:
     assert err.value.context.get("device") == "hand"
     assert results == [] and not bridge.closing
     assert ("stop",) in hand.events  # the failed command was followed by a stop
+
+
+def test_the_result_has_the_dtypes_close_result_declares_whatever_the_hand_sends() -> None:
+    """A backend may hand the bridge float64 pressures and flex (TactileSample.validate checks
+    their shape and finiteness, not their dtype): the close's result still carries float32
+    ones, as CloseResult declares (the wire sends each array in its own dtype), copied from
+    the stopping sample."""
+    p = np.zeros((3, 9))  # float64
+    p[1, 4] = 100.0  # at the ceiling: the first sample stops the close
+    flex = np.array([0.125, 0.25, 0.375])
+    s = TactileSample(stamp=0.0, seq=0, pressure=p, contact=np.zeros((3, 9), bool), flex=flex)
+    s.validate()
+    r = CloseRun(CloseCommand(thresholds=np.full(3, 60.0), ceiling=100.0),
+                 BridgeConfig(settle_samples=0), None, 0.025, 0.0, math.inf)
+    assert r.step(s) == STOP and r.result is not None  # no settling: the result at once
+    res = r.result
+    assert (res.reason, res.finger) == ("ceiling", 1)
+    assert res.pressure.dtype == np.float32 and res.flex.dtype == np.float32
+    assert res.pressure[1, 4] == 100.0 and res.flex.tolist() == [0.125, 0.25, 0.375]
+    p[1, 4], flex[0] = 0.0, 0.0  # the hand's buffers reused: the result keeps its own
+    assert res.pressure[1, 4] == 100.0 and res.flex[0] == 0.125
