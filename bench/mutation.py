@@ -714,6 +714,12 @@ class ModuleResult:
         d_alive = [d for d in self.declarations if d["outcome"] != "killed"]
         counted = total - len(wording) + len(self.declarations)
         surv = len(rest) + len(d_alive)
+        # the textbook mutation score beside our rate: caught / (every mutant less the
+        # equivalent ones); only a reason that says plainly "equivalent:" makes a survivor
+        # equivalent here (not "equivalent but at one value", "unobservable", "log only", ...)
+        equivalent = [s for s in rest if s["why"].startswith("equivalent:")]
+        caught = total - len(alive) + len(self.declarations) - len(d_alive)
+        scored = total + len(self.declarations) - len(equivalent)
         return {
             "module": self.module, "mutmut": self.counts, "mutants": total,
             "survived": len(alive), "message_wording": len(wording),
@@ -721,6 +727,8 @@ class ModuleResult:
             "counted": counted, "counted_survived": surv,
             "survival_rate": round(surv / counted, 4) if counted else 0.0,
             "explained": len(explained), "unexplained": len(rest) - len(explained),
+            "equivalent": len(equivalent),
+            "mutation_score": round(caught / scored, 4) if scored else 0.0,
             "seconds": round(self.seconds, 1), "partial": self.partial,
         }
 
@@ -892,10 +900,12 @@ def write_report(out: Path, results: list[ModuleResult]) -> None:
              "Command: `python -m bench.mutation` (bench/mutation.py). Rate = surviving / "
              "counted mutants; counted = mutmut's mutants less the survivors that change only "
              "a message's wording or only what is logged, plus the declaration mutants. "
-             "Equivalent survivors stay counted (listed with why).", "",
+             "Equivalent survivors stay counted (listed with why). Score = the textbook "
+             "mutation score, caught (killed or timed out) / (mutants + declarations − the "
+             "survivors explained as plainly equivalent).", "",
              "| module | mutmut mutants | killed | survived | wording/log only | declarations "
-             "(survived) | rate | unexplained | s |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "(survived) | rate | unexplained | equivalent | score | s |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for m in mods:
         counts: dict[str, int] = m["mutmut"]  # type: ignore[assignment]
         lines.append(f"| {m['module']} | {m['mutants']} | {counts.get('killed', 0)} | "
@@ -903,7 +913,10 @@ def write_report(out: Path, results: list[ModuleResult]) -> None:
                      f"({m['declarations_survived']}) | "
                      f"{100 * float(m['survival_rate']):.1f} % "  # type: ignore[arg-type]
                      f"({m['counted_survived']}/{m['counted']}) | {m['unexplained']} | "
-                     f"{m['seconds']}{' (timed out: partial)' if m.get('partial') else ''} |")
+                     f"{m.get('equivalent', '')} | "
+                     + (f"{100 * float(m['mutation_score']):.1f} % | "  # type: ignore[arg-type]
+                        if "mutation_score" in m else " | ")
+                     + f"{m['seconds']}{' (timed out: partial)' if m.get('partial') else ''} |")
     for m in mods:
         lines += ["", f"## {m['module']}", ""]
         for d in m["declaration_mutants"]:  # type: ignore[attr-defined]

@@ -102,3 +102,22 @@ def test_a_logging_if_with_an_else_is_not_log_only(tmp_path: Path) -> None:
     assert _log_only_in_source(diff, (str(f),))  # no else: only when it logs
     f.write_text("\n".join(body).format("        else:\n            n = 0") + "\n")
     assert not _log_only_in_source(diff, (str(f),))
+
+
+def test_the_textbook_score_leaves_out_only_plainly_equivalent_survivors() -> None:
+    """caught / (mutants + declarations − equivalent): 8 killed and 1 timed out of 12 mutmut
+    mutants, 2 declarations (1 killed); of the 3 survivors one is plainly equivalent, one only
+    logs and one is harmless: (9 + 1) / (12 + 2 − 1)."""
+    from bench.mutation import ModuleResult
+
+    def sv(kind: str, why: str) -> dict[str, str]:
+        return {"mutant": why, "status": "survived", "function": "f", "kind": kind,
+                "why": why, "diff": ""}
+
+    r = ModuleResult("bridge", {"killed": 8, "timeout": 1, "survived": 3},
+                     [sv("survived", "equivalent: the same"), sv("log only", ""),
+                      sv("survived", "harmless: sooner")],
+                     [{"outcome": "killed"}, {"outcome": "survived"}])
+    s = r.summary()
+    assert (s["equivalent"], s["mutation_score"]) == (1, round(10 / 13, 4))
+    assert (s["counted_survived"], s["counted"]) == (3, 13)  # 2 survivors + 1 declaration
