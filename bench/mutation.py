@@ -280,6 +280,10 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
     ("bridge", "CloseRun.__init__", r"self\.(lead|lookahead) = 1\.0",
      "log only: the lead and the look-ahead go only to close_done's lead_ms and "
      "lookahead_ms (a lead stop sets the one, a ceiling prediction the other)"),
+    ("bridge", "CloseRun.step", r"if self\.cfg\.threshold_lead >= 0\.0:",
+     "equivalent: with the lead off (0; the config refuses a negative share) nothing reads "
+     "the significant pressures' last values and rises; keeping them then costs only the time "
+     "the guard saves on every sample"),
     ("bridge", "CloseRun.step", r"hold = None",
      "equivalent: the flag is only tested for truth"),
     ("bridge", "CloseRun._lead_stop", r"best, best_ratio = -2, 0\.0",
@@ -287,9 +291,6 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
     ("bridge", "CloseRun._lead_stop", r"if rise < 0\.0:",
      "equivalent: with no rise the lead adds nothing, and a significant pressure already at "
      "its threshold stopped the close in the crossing check before"),
-    ("bridge", "CloseRun.step", r"flex\[k\] - pflex\[k\] >= 1e-6",
-     "equivalent: a finger moving exactly 1e-6 rad in a sample is below any encoder's "
-     "resolution"),
     ("bridge", "significant_pressure_rows", r"if m < 0\.0:",
      "equivalent: with a maximum of exactly 0 the loop averages the readings at or above 0, "
      "which are all 0: the same 0"),
@@ -408,9 +409,6 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
     ("bridge", "CloseRun.step", r"if rate >= 0\.0:",
      "equivalent: with no rise the prediction is the reading itself, which the hard check "
      "before it has already compared with the ceiling"),
-    ("bridge", "CloseRun.step", r"if rate > 1\.0:",
-     "harmless for integer sensor counts: a rise under 1 count/s adds under 0.1 count over "
-     "any look-ahead the config allows, never lifting a reading ≤ ceiling − 1 to the ceiling"),
     ("bridge", "CloseRun.step", r"fast\[k\] = None",
      "equivalent: the flag is only tested for truth"),
     ("bridge", "CloseRun._touching", r"zip\(row, base, (strict=(None|False))?\)",

@@ -429,3 +429,69 @@ def test_a_finger_only_flagged_in_contact_is_not_stopped_with_the_pressing_one()
     assert r.step(x(0, 30.0, (0.0, 0.0, 0.0))) == SET_VELOCITY
     assert r.step(x(1, 50.0, (0.02, 0.05, 0.05))) == SET_VELOCITY
     assert r.held == [True, False, False] and r.velocity[1] > 0.0 and r.velocity[2] > 0.0
+
+
+def _f64(x: TactileSample, flex: tuple[float, float, float]) -> TactileSample:
+    """The sample with float64 flex, as a backend may send it (validate checks shape and
+    finiteness, not dtype): a move of exactly 1e-6 rad from 0 is then exactly 1e-6."""
+    x.flex = np.asarray(flex, np.float64)
+    return x
+
+
+@pytest.mark.parametrize(("moved", "expected"), [
+    (1e-6, NONE),          # exactly the tolerance: not closing; the rise margin: 48 + 45 = 93
+    (2e-6, SET_VELOCITY),  # past it: closing, the free margin: 48 + 72 = 120, finger 0 held
+])
+def test_a_finger_not_touching_closes_only_past_a_micro_radian_a_sample(
+        moved: float, expected: int) -> None:
+    r = run()
+    contact = np.zeros((3, 9), bool)
+    contact[0, :] = True
+
+    def s(seq: int, peak: float, flex1: float) -> TactileSample:
+        x = _f64(sample(seq, (peak, 0, 0)), (0.0, flex1, 0.0))
+        x.contact = contact
+        return x
+
+    assert r.step(s(0, 30.0, 0.0)) == SET_VELOCITY
+    assert r.step(s(1, 48.0, moved)) == expected
+    assert r.held == [expected == SET_VELOCITY, False, False]
+
+
+@pytest.mark.parametrize(("moved", "expected"), [
+    # its flex moved exactly 1e-6 rad: at rest, its stop has landed, so its rise 50 → 70 is
+    # the free finger pushing the head into it: 70 + 2·20·2 = 150 ≥ 100 stops the hand
+    (1e-6, STOP),
+    # moved 2e-6 rad before its stop is due to land (3/32 s): still in flight, its rise was
+    # foreseen when it was held, the close goes on
+    (2e-6, NONE),
+])
+def test_a_held_finger_has_landed_once_it_moves_no_more_than_a_micro_radian(
+        moved: float, expected: int) -> None:
+    r = run()
+    assert r.step(_f64(_per_finger(0, 30.0, 0.0, 0.0), (0.0, 0.0, 0.0))) == SET_VELOCITY
+    # 30 → 50 while finger 1 closes free: finger 0 alone is held (50 + 2·20·2 = 130)
+    assert r.step(_f64(_per_finger(1, 50.0, 0.0, 0.05), (0.0, 0.05, 0.0))) == SET_VELOCITY
+    assert r.held == [True, False, False] and r.held_until[0] == 3 / 32
+    assert r.step(_f64(_per_finger(2, 70.0, 0.0, 0.10), (moved, 0.10, 0.0))) == expected
+    assert r.rested[0] == (expected == STOP)
+    if expected == STOP:
+        assert (r.reason, r.finger) == ("ceiling", 0)
+
+
+@pytest.mark.parametrize(("rise", "expected"), [
+    # 1/32 count a sample is 1 count/s: 99.921875 + 1.25 · 1 · 1/16 = 100, the ceiling exactly
+    (1 / 32, STOP),
+    # half that: 99.921875 + 0.0390625, under it
+    (1 / 64, NONE),
+])
+def test_a_rise_of_one_count_a_second_is_foreseen(rise: float, expected: int) -> None:
+    """Any rise is foreseen, however slow and however close to the ceiling it starts: the
+    sim's and the ReFlex's counts are whole, but a TactileSample carries floats and the rule
+    must not depend on a backend rounding them (threshold above the reading)."""
+    cmd = CloseCommand(thresholds=np.full(3, 99.96875), ceiling=100.0, timeout=5.0)
+    r = CloseRun(cmd, CFG, None, PERIOD, 0.0, math.inf)
+    got = decisions(r, [sample(0, (99.921875 - rise, 0, 0)), sample(1, (99.921875, 0, 0))])
+    assert got == [SET_VELOCITY, expected]
+    if expected == STOP:
+        assert (r.reason, r.finger, r.lookahead) == ("ceiling", 0, 1 / 16)
