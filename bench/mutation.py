@@ -268,15 +268,25 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
      "equivalent: overwritten before anything reads it (each sample's significant pressures "
      "and maxima are computed into these lists in place, the first before any decision, and "
      "an abort computes them from its last sample before its stop copies them)"),
-    ("bridge", "CloseRun.step", r"best = -2|free = None|changed = None",
-     "equivalent: any index below 0 is 'none'; the flags are only tested for truth"),
+    ("bridge", "CloseRun.step", r"hard = -2|hard_v = 1\.0|best = -2|free = None|changed = None",
+     "equivalent: any index below 0 is 'none'; a reading at or above the ceiling (at least 1 "
+     "count, CloseCommand's floor) is at least 1 too; the flags are only tested for truth"),
+    ("bridge", "CloseRun.step", r"if vel\[k\] >= v:",
+     "equivalent: at equal speeds either one is taken"),
+    ("bridge", "CloseRun._lead_stop", r"if v <= self\.velocity\[k\]:",
+     "equivalent: at equal speeds either one is taken"),
+    ("bridge", "CloseRun.step", r"if age >= self\.max_lag:",
+     "equivalent: the running maximum is the same whether ties replace it"),
+    ("bridge", "CloseRun.step", r"steps if steps > 1 else 1",
+     "equivalent: a one-step gap is one period either way"),
     ("bridge", "CloseRun.__init__",
      r"self\.(held_until = \[1\.0\]|touch_flex = \[1\.0\]|hold_finger = -2"
      r"|progress_t = \[1\.0\]|prev_spt = \[1\.0\])",
      "equivalent: set before anything reads them (a finger's hold time when it is held and "
      "read only while it is; its flex at its first touch, read only once it touched; each "
-     "finger's progress time and last significant pressure on the second sample, before the "
-     "block check and the lead read them); any hold_finger below 0 is 'none'"),
+     "finger's progress time on the second sample, before the block check reads it, and its "
+     "last significant pressure on the first, before the lead reads it from the second on); "
+     "any hold_finger below 0 is 'none'"),
     ("bridge", "CloseRun.__init__", r"self\.(lead|lookahead) = 1\.0",
      "log only: the lead and the look-ahead go only to close_done's lead_ms and "
      "lookahead_ms (a lead stop sets the one, a ceiling prediction the other)"),

@@ -319,8 +319,13 @@ class CloseRun:
         # --- stop decisions, in order of precedence (safety first)
         ceiling = self.ceiling
         thr = self.thr
-        hard = max(range(N_FINGERS), key=mx.__getitem__)  # ties: the lowest index
-        if mx[hard] >= ceiling:
+        # (plain loops and ifs, not max(): this runs on every sample; see the module's doc)
+        hard = -1
+        hard_v = 0.0
+        for k in range(N_FINGERS):
+            if mx[k] >= ceiling and mx[k] > hard_v:
+                hard, hard_v = k, mx[k]
+        if hard >= 0:
             return self._stop(s, "ceiling", hard)
         # several fingers in one sample: report the one furthest past its own threshold
         # (ties: the lowest index)
@@ -334,7 +339,8 @@ class CloseRun:
             return self._stop(s, "threshold", best)
         if now is not None:
             age = now - s.stamp
-            self.max_lag = max(self.max_lag, age)
+            if age > self.max_lag:
+                self.max_lag = age
             if age > self.cfg.max_sample_age:
                 return self._stop(s, "behind", -1)
         flex = s.flex.tolist()
@@ -344,7 +350,7 @@ class CloseRun:
             # the hand samples every period whatever their arrival jitter (the ROS node's
             # hand_state comes in bursts after a /set_speed stall): time by sample count
             steps = s.seq - self.prev_seq
-            dt = max(steps, 1) * self.period
+            dt = (steps if steps > 0 else 1) * self.period
             window = self.cfg.rise_window
             pflex = self.prev_flex
             vel = self.velocity
@@ -378,7 +384,9 @@ class CloseRun:
                 if rate > 0.0:
                     # the finger's speed: as commanded or as seen (a slow-down may not have
                     # landed yet), whichever is faster
-                    v = max((flex[k] - pflex[k]) / dt, vel[k])
+                    v = (flex[k] - pflex[k]) / dt
+                    if vel[k] > v:
+                        v = vel[k]
                     la = self.latency + v * self.decel_time
                     if mx[k] + margin * rate * la >= ceiling:
                         self.lookahead = la
@@ -501,7 +509,9 @@ class CloseRun:
             rise = ((spt[k] - ps[k]) / dt + sum(h)) / (len(h) + 1)
             if rise <= 0.0:
                 continue
-            lead = age + lag + max(v, self.velocity[k]) * self.decel_time
+            if v < self.velocity[k]:
+                v = self.velocity[k]
+            lead = age + lag + v * self.decel_time
             r = (spt[k] + rise * lead) / thr[k]
             if r >= 1.0 and r > best_ratio:
                 best, best_ratio = k, r
