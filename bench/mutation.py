@@ -268,9 +268,8 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
      "equivalent: overwritten before anything reads it (each sample's significant pressures "
      "and maxima are computed into these lists in place, the first before any decision, and "
      "an abort computes them from its last sample before its stop copies them)"),
-    ("bridge", "CloseRun.step", r"hard = -2|hard_v = 1\.0|best = -2|free = None|changed = None",
-     "equivalent: any index below 0 is 'none'; a reading at or above the ceiling (at least 1 "
-     "count, CloseCommand's floor) is at least 1 too; the flags are only tested for truth"),
+    ("bridge", "CloseRun.step", r"hard = -2|best = -2|free = None|changed = None",
+     "equivalent: any index below 0 is 'none'; the flags are only tested for truth"),
     ("bridge", "CloseRun.step", r"if vel\[k\] >= v:",
      "equivalent: at equal speeds either one is taken"),
     ("bridge", "CloseRun._lead_stop", r"if v <= self\.velocity\[k\]:",

@@ -466,3 +466,16 @@ def test_the_result_has_the_dtypes_close_result_declares_whatever_the_hand_sends
     assert res.pressure[1, 4] == 100.0 and res.flex.tolist() == [0.125, 0.25, 0.375]
     p[1, 4], flex[0] = 0.0, 0.0  # the hand's buffers reused: the result keeps its own
     assert res.pressure[1, 4] == 100.0 and res.flex[0] == 0.125
+
+
+def test_the_ceiling_holds_at_the_lowest_one_a_close_may_ask_for() -> None:
+    """CloseCommand accepts a ceiling from 1 count: a sensor reading exactly 1 is at it, and
+    the close stops for the ceiling (not for the threshold below it, checked after)."""
+    cmd = CloseCommand(thresholds=np.full(3, 0.5), ceiling=1.0)
+    cmd.validate()
+    p = np.zeros((3, 9), np.float32)
+    p[2, 0] = 1.0
+    s = TactileSample(stamp=0.0, seq=0, pressure=p, contact=np.zeros((3, 9), bool),
+                      flex=np.zeros(3, np.float32))
+    r = CloseRun(cmd, BridgeConfig(), None, 0.025, 0.0, math.inf)
+    assert r.step(s) == STOP and (r.reason, r.finger) == ("ceiling", 2)
