@@ -264,31 +264,35 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
      "harmless: the previous model is removed after the new one is in place and synced; a "
      "removal that fails (only if someone changed its permissions meanwhile) raises instead "
      "of leaving the copy behind, the new model standing either way"),
-    ("bridge", "CloseRun.__init__",
-     r"self\.(phase = -2|t0 = (None|1\.0)|t_phase = (None|1\.0)|spt = \[1\.0\]"
-     r"|maxima = \[1\.0\]|base: .* = (None|\[\[1\.0\])|lookahead = 1\.0|settle_n = None"
-     r"|stop_spt = \[1\.0\]|peak = \[1\.0\]|reason = (None|\"XXXX\")|finger = (None|\+1|-2)"
-     r"|stop_sample: .* = \"\"|prev_flex = (None|\[1\.0\])|prev_seq = (None|1)"
-     r"|fast = \[False\])",
-     "equivalent: overwritten before anything reads it (the first sample sets the start "
-     "times, offsets, pressures, maxima and previous readings; the close's start sets every "
-     "finger's speed flag; a stop or an abort sets reason, finger, stop sample, pressures, "
-     "peak and settle count; lookahead goes only to the log); any phase below 0 is 'not "
-     "started'"),
-    ("bridge", "CloseRun.step",
-     r"self\._settle\(None\)|hard = -2|hard_v = 1\.0|best = -2|free = None|changed = None",
-     "equivalent: _settle does not read the sample; any index below 0 is 'none'; a reading "
-     "at or above the ceiling (at least 5 counts) is above 1 too; the flags are only tested "
-     "for truth"),
+    ("bridge", "CloseRun.__init__", r"self\.(spt|maxima) = \[1\.0\]",
+     "equivalent: overwritten before anything reads it (each sample's significant pressures "
+     "and maxima are computed into these lists in place, the first before any decision, and "
+     "an abort computes them from its last sample before its stop copies them)"),
+    ("bridge", "CloseRun.step", r"hard = -2|best = -2|free = None|changed = None",
+     "equivalent: any index below 0 is 'none'; the flags are only tested for truth"),
+    ("bridge", "CloseRun.step", r"if vel\[k\] >= v:",
+     "equivalent: at equal speeds either one is taken"),
+    ("bridge", "CloseRun._lead_stop", r"if v <= self\.velocity\[k\]:",
+     "equivalent: at equal speeds either one is taken"),
+    ("bridge", "CloseRun.step", r"if age >= self\.max_lag:",
+     "equivalent: the running maximum is the same whether ties replace it"),
+    ("bridge", "CloseRun.step", r"steps if steps > 1 else 1",
+     "equivalent: a one-step gap is one period either way"),
     ("bridge", "CloseRun.__init__",
      r"self\.(held_until = \[1\.0\]|touch_flex = \[1\.0\]|hold_finger = -2"
      r"|progress_t = \[1\.0\]|prev_spt = \[1\.0\])",
      "equivalent: set before anything reads them (a finger's hold time when it is held and "
      "read only while it is; its flex at its first touch, read only once it touched; each "
-     "finger's progress time and last significant pressure on the second sample, before the "
-     "block check and the lead read them); any hold_finger below 0 is 'none'"),
-    ("bridge", "CloseRun.__init__", r"self\.lead = 1\.0",
-     "log only: the lead goes only to close_done's lead_ms, and a lead stop sets it"),
+     "finger's progress time on the second sample, before the block check reads it, and its "
+     "last significant pressure on the first, before the lead reads it from the second on); "
+     "any hold_finger below 0 is 'none'"),
+    ("bridge", "CloseRun.__init__", r"self\.(lead|lookahead) = 1\.0",
+     "log only: the lead and the look-ahead go only to close_done's lead_ms and "
+     "lookahead_ms (a lead stop sets the one, a ceiling prediction the other)"),
+    ("bridge", "CloseRun.step", r"if self\.cfg\.threshold_lead >= 0\.0:",
+     "equivalent: with the lead off (0; the config refuses a negative share) nothing reads "
+     "the significant pressures' last values and rises; keeping them then costs only the time "
+     "the guard saves on every sample"),
     ("bridge", "CloseRun.step", r"hold = None",
      "equivalent: the flag is only tested for truth"),
     ("bridge", "CloseRun._lead_stop", r"best, best_ratio = -2, 0\.0",
@@ -296,32 +300,14 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
     ("bridge", "CloseRun._lead_stop", r"if rise < 0\.0:",
      "equivalent: with no rise the lead adds nothing, and a significant pressure already at "
      "its threshold stopped the close in the crossing check before"),
-    ("bridge", "CloseRun._lead_stop", r"if v <= self\.velocity\[k\]:",
-     "equivalent: at equal speeds either one is taken"),
-    ("bridge", "CloseRun.step", r"flex\[k\] - pflex\[k\] >= 1e-6",
-     "equivalent: a finger moving exactly 1e-6 rad in a sample is below any encoder's "
-     "resolution"),
-    ("bridge", "CloseRun._settle", r"spt\[k\] >= peak\[k\]",
-     "equivalent: at equal values the peak is the same"),
-    ("bridge", "CloseRun._start_closing", r"self\.t_phase = None",
-     "equivalent: the phase start is read only during the pre-curl, which has ended here"),
     ("bridge", "significant_pressure_rows", r"if m < 0\.0:",
      "equivalent: with a maximum of exactly 0 the loop averages the readings at or above 0, "
      "which are all 0: the same 0"),
-    ("bridge", "Bridge.__init__", r'log\.get\((None|"XXdrivers|"DRIVERS)',
-     "log only: the logger's name"),
-    ("bridge", "Bridge.__init__", r"self\.last_sample_time = None",
-     "equivalent: a close sets it before its stall watchdog reads it"),
-    ("bridge", "Bridge.run", r"failures (==|!=) [12] (or|and) failures [%/] 4[01] [=!]= [01]",
-     "log only: how often a run of failed reads is logged"),
     ("bridge", "Bridge.run", r"delivered = None",
      "equivalent: None is as false as False"),
     ("bridge", "Bridge.run", r"raise ValueError\(None\)",
      "message wording: the refused sample's reason reaches only the log and the failed "
      "close's message"),
-    ("bridge", "Bridge.close_until", r"if run\.speed <= float\(cmd\.speed\)|max_travelXX\"|"
-     r"HAND\.NODE\.MAX_TRAVEL|reason [!=]= \"(XXbehindXX|BEHIND|behind)\"",
-     "log only: whether the speed cap or a bridge behind its hand is logged, and the hint"),
     ("bridge", "Bridge.close_until", r'run\.abort\((None|"XXstoppedXX"|"STOPPED"|"stopped", '
      r'None), self\.latest\)|run\.abort\("stopped", None\)',
      "unobservable: the caller went away (cancelled), so nobody reads the result's reason or "
@@ -373,37 +359,16 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
     ("bridge", "Bridge._watch_stall", r"self\.cfg\.stall_timeout / 3",
      "harmless: the watchdog polls more often, so it trips at its timeout or sooner, never "
      "later"),
-    ("bridge", "CloseRun.__init__", r"(period: float = 1\.025|command_lag: float = 1\.0"
-     r"|deceleration: float = )",
-     "unused defaults: the bridge always passes the hand's period, lag and deceleration"),
-    ("bridge", "CloseRun.__init__", r"0\.0 if \(not math\.isfinite\(deceleration\)\) and False",
-     "equivalent: 0.5 / inf is 0.0, the value the guard gives"),
     ("bridge", "CloseRun.step", r"if rate >= 0\.0:",
      "equivalent: with no rise the prediction is the reading itself, which the hard check "
      "before it has already compared with the ceiling"),
-    ("bridge", "CloseRun.step", r"if rate > 1\.0:",
-     "harmless for integer sensor counts: a rise under 1 count/s adds under 0.1 count over "
-     "any look-ahead the config allows, never lifting a reading ≤ ceiling − 1 to the ceiling"),
-    ("bridge", "CloseRun.step", r"if vel\[k\] >= v:",
-     "equivalent: at equal speeds either one is taken"),
-    ("bridge", "CloseRun.step", r"if age >= self\.max_lag:",
-     "equivalent: the running maximum is the same whether ties replace it"),
     ("bridge", "CloseRun.step", r"fast\[k\] = None",
      "equivalent: the flag is only tested for truth"),
-    ("bridge", "CloseRun.step", r"steps if steps > 1 else 1",
-     "equivalent: a one-step gap is one period either way"),
-    ("bridge", "CloseRun.step", r"\[v if v <= cap else cap",
-     "equivalent: at v == cap both branches give the same value"),
     ("bridge", "CloseRun._touching", r"zip\(row, base, (strict=(None|False))?\)",
      "equivalent: a finger's row and its baseline are always nine sensors long"),
     ("bridge", "CloseRun._finish",
-     r"(np\.(asarray|array)\((s\.pressure|self\.stop_spt|s\.flex|self\.peak), "
-     r"(dtype=None)?\)|over\.astype\(None\))",
-     "equivalent for the samples the backends make (float32, as TactileSample declares); "
-     "lists of Python floats become float64 by default"),
-    ("bridge", "CloseRun.abort", r"self\.reason, self\.finger, self\.phase = reason, [-+][12],",
-     "unobservable: a close stopped before any sample ends in an error, never a CloseResult, "
-     "so its finger is reported nowhere"),
+     r"np\.asarray\((self\.stop_spt|self\.peak), (dtype=None)?\)",
+     "equivalent: lists of Python floats become float64 by default, the dtype given"),
     ("folds", "grouped_subsample", r"replace=None",
      "equivalent: None is as false as False for numpy's choice"),
     ("tactile", "TactileMonitor.__init__", r'float\("-INF"\)',
@@ -552,8 +517,12 @@ def _changed_strings_only(diff: str) -> bool:
     return True
 
 
+# a logging call, or the lookup of a logger (its name labels the lines it logs)
 _LOG_CALL = re.compile(r"(\b_?log\.(debug|info|warning|error|exception)|\.emit"
-                       r"|getattr\(self\._log, \w+\))\(")
+                       r"|getattr\(self\._log, \w+\)|^\s*self\._log = log\.get)\(")
+# the function a call calls, when it is a logging one
+_LOG_FUNC = re.compile(r"(\b_?log\.(debug|info|warning|error|exception)|\.emit"
+                       r"|getattr\(self\._log, \w+\))$")
 
 
 def _log_only(diff: str) -> bool:
@@ -591,6 +560,46 @@ def _log_only(diff: str) -> bool:
         if not inside:
             return False
     return True
+
+
+def _log_only_in_source(diff: str, files: tuple[str, ...]) -> bool:
+    """The mutant changes one line that lies within a statement that is nothing but a logging
+    call (beyond the diff's context, which _log_only reads), or the condition of an ``if``
+    whose body is nothing but logging calls and that has no ``else``: it changes what or when
+    something is logged, not what the cell does. The line is found in the module's source by
+    the diff's unchanged lines around it (mutmut shows the function dedented) and read with
+    ``ast``."""
+    import ast
+
+    lines = [ln for ln in diff.splitlines() if not ln.startswith(("---", "+++", "@@"))]
+    minus = [i for i, ln in enumerate(lines) if ln.startswith("-")]
+    plus = [i for i, ln in enumerate(lines) if ln.startswith("+")]
+    if len(minus) != 1 or len(plus) != 1:
+        return False
+    header = re.sub(r"#.*$", "", lines[minus[0]][1:]).strip()
+    # the original lines (context and the removed one), stripped, and where the removed one is
+    orig = [ln[1:].strip() for ln in lines if not ln.startswith("+")]
+    at = [i for i, ln in enumerate(lines) if not ln.startswith("+")].index(minus[0])
+
+    def logs(st: ast.stmt, text: str) -> bool:
+        return (isinstance(st, ast.Expr) and isinstance(st.value, ast.Call)
+                and bool(_LOG_FUNC.search(ast.get_source_segment(text, st.value.func) or "")))
+
+    for rel in files:
+        text = (ROOT / rel).read_text(encoding="utf-8")
+        src = [ln.strip() for ln in text.splitlines()]
+        starts = [k for k in range(len(src) - len(orig) + 1) if src[k:k + len(orig)] == orig]
+        if len(starts) != 1:
+            continue
+        lineno = starts[0] + at + 1
+        for node in ast.walk(ast.parse(text)):
+            if (isinstance(node, ast.stmt) and logs(node, text)
+                    and node.lineno < lineno <= (node.end_lineno or 0)):
+                return True  # an argument line of the call (its first line is _log_only's)
+            if (isinstance(node, ast.If) and node.lineno == lineno
+                    and re.match(r"(el)?if .*:$", header)):
+                return not node.orelse and all(logs(st, text) for st in node.body)
+    return False
 
 
 # Survivors whose reason depends on the line replaced as well as on its replacement (the same
@@ -640,7 +649,8 @@ class ModuleResult:
         r = cls(m["module"], dict(m["mutmut"]), list(m["survivors"]),
                 list(m["declaration_mutants"]), float(m["seconds"]), bool(m.get("partial")))
         for sv in r.survivors:
-            sv["kind"] = ("log only" if _log_only(sv["diff"]) else
+            sv["kind"] = ("log only" if _log_only(sv["diff"])
+                          or _log_only_in_source(sv["diff"], MODULES[r.module].files) else
                           "message wording" if _changed_strings_only(sv["diff"])
                           else sv["status"])
             sv["why"] = _explain(r.module, sv["function"], sv["diff"])
@@ -655,6 +665,12 @@ class ModuleResult:
         d_alive = [d for d in self.declarations if d["outcome"] != "killed"]
         counted = total - len(wording) + len(self.declarations)
         surv = len(rest) + len(d_alive)
+        # the textbook mutation score beside our rate: caught / (every mutant less the
+        # equivalent ones); only a reason that says plainly "equivalent:" makes a survivor
+        # equivalent here (not "equivalent but at one value", "unobservable", "log only", ...)
+        equivalent = [s for s in rest if s["why"].startswith("equivalent:")]
+        caught = total - len(alive) + len(self.declarations) - len(d_alive)
+        scored = total + len(self.declarations) - len(equivalent)
         return {
             "module": self.module, "mutmut": self.counts, "mutants": total,
             "survived": len(alive), "message_wording": len(wording),
@@ -662,6 +678,8 @@ class ModuleResult:
             "counted": counted, "counted_survived": surv,
             "survival_rate": round(surv / counted, 4) if counted else 0.0,
             "explained": len(explained), "unexplained": len(rest) - len(explained),
+            "equivalent": len(equivalent),
+            "mutation_score": round(caught / scored, 4) if scored else 0.0,
             "seconds": round(self.seconds, 1), "partial": self.partial,
         }
 
@@ -699,7 +717,7 @@ def collect(name: str, mod: Module, work: Path) -> ModuleResult:
             diff = _mutmut(work, "show", mutant, timeout=300)
             diff = "\n".join(line for line in diff.splitlines() if not line.startswith("#"))
             fn = _function(mutant)
-            kind = ("log only" if _log_only(diff) else
+            kind = ("log only" if _log_only(diff) or _log_only_in_source(diff, mod.files) else
                     "message wording" if _changed_strings_only(diff) else status)
             res.survivors.append({"mutant": mutant, "status": status, "function": fn,
                                   "kind": kind, "why": _explain(name, fn, diff),
@@ -836,10 +854,12 @@ def write_report(out: Path, results: list[ModuleResult]) -> None:
              "Command: `python -m bench.mutation` (bench/mutation.py). Rate = surviving / "
              "counted mutants; counted = mutmut's mutants less the survivors that change only "
              "a message's wording or only what is logged, plus the declaration mutants. "
-             "Equivalent survivors stay counted (listed with why).", "",
+             "Equivalent survivors stay counted (listed with why). Score = the textbook "
+             "mutation score, caught (killed or timed out) / (mutants + declarations − the "
+             "survivors explained as plainly equivalent).", "",
              "| module | mutmut mutants | killed | survived | wording/log only | declarations "
-             "(survived) | rate | unexplained | s |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "(survived) | rate | unexplained | equivalent | score | s |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for m in mods:
         counts: dict[str, int] = m["mutmut"]  # type: ignore[assignment]
         lines.append(f"| {m['module']} | {m['mutants']} | {counts.get('killed', 0)} | "
@@ -847,7 +867,10 @@ def write_report(out: Path, results: list[ModuleResult]) -> None:
                      f"({m['declarations_survived']}) | "
                      f"{100 * float(m['survival_rate']):.1f} % "  # type: ignore[arg-type]
                      f"({m['counted_survived']}/{m['counted']}) | {m['unexplained']} | "
-                     f"{m['seconds']}{' (timed out: partial)' if m.get('partial') else ''} |")
+                     f"{m.get('equivalent', '')} | "
+                     + (f"{100 * float(m['mutation_score']):.1f} % | "  # type: ignore[arg-type]
+                        if "mutation_score" in m else " | ")
+                     + f"{m['seconds']}{' (timed out: partial)' if m.get('partial') else ''} |")
     for m in mods:
         lines += ["", f"## {m['module']}", ""]
         for d in m["declaration_mutants"]:  # type: ignore[attr-defined]
