@@ -9,9 +9,14 @@ characterization of the Kinect V2 time-of-flight camera", Robotics and Autonomou
 (2016): the random uncertainty grows with depth and with the radial coordinate, 1.5 mm to tens
 of mm by scene; Sarbolandi, Lefloch & Kolb, "Kinect range sensing: structured-light versus
 time-of-flight Kinect", CVIU 139 (2015), arXiv 1505.05459: flying pixels, multipath, error vs
-incidence angle. Not modelled: the growth with incidence angle (the noise here depends on range
-only); the feature extractor is tested at 3–5× this noise (issue 9), which covers the heads'
-steep flanks.
+incidence angle. The growth with the incidence angle θ (between the line of sight and the
+surface normal) follows the axial noise model of Fankhauser, Bloesch, Rodriguez, Kaestner,
+Hutter & Siegwart, "Kinect v2 for Mobile Robot Navigation: Evaluation and Modeling", ICAR 2015:
+σ_z(z, θ) = σ_range(z) + 0.1 mm · z^1.5 · θ² / (π/2 − θ)²  (z in m), the angle term being that
+paper's (eq. for the axial noise; coefficient 0.1 mm as quoted from it, re-check against the
+PDF: the abstract, which the search tool holds, names distance and surface angle but not the
+numbers). θ is found per pixel from the ideal depth image's own normals (the back-projected
+neighbours' cross product), so any caller — the sim camera, the feature tests' scenes — gets it.
 """
 
 from __future__ import annotations
@@ -28,6 +33,16 @@ class DepthNoise:
     # σ of depth noise at 1 m, mm (Kinect v2: ~1–3 mm near 1 m, Corti et al. 2016 above);
     # grows with the square of range
     sigma_at_1m: float = 1.5
+    # σ added by a surface seen at incidence θ, mm at 1 m, × z^1.5 θ²/(π/2 − θ)²: Fankhauser
+    # et al. 2015 (module doc): +0.4 mm at 60°, +1.2 at 70°, +6.4 at 80° (1 m). 0 = range only
+    # (the bed before 2026-12-15 13:30)
+    sigma_incidence: float = 0.1
+    # incidence angle (deg) the term is evaluated at most: grazing pixels (the model diverges at
+    # 90°) get the 80° σ; past it the Kinect mostly returns flying or no pixels anyway
+    incidence_max_deg: float = 80.0
+    # depth intrinsics (fx, fy, cx, cy, pixels) used to find the normals: Kinect v2's
+    # (policies.camera.KINECT_V2_DEPTH); the sim camera passes its own
+    intrinsics: tuple[float, float, float, float] = (365.456, 365.456, 254.878, 205.395)
     # share of pixels that drop out to 0 at random (isolated invalid pixels)
     dropout: float = 0.01
     # number of small invalid blobs (holes) per frame, each a few pixels across
@@ -48,11 +63,65 @@ class DepthNoise:
                 raise ValueError(f"depth noise {name} must be >= 0")
         if not 0 <= self.dropout < 0.5:
             raise ValueError("depth noise dropout must be in [0, 0.5)")
+        if self.sigma_incidence < 0:
+            raise ValueError("depth noise sigma_incidence must be >= 0 (mm at 1 m)")
+        if not 0 < self.incidence_max_deg < 90:
+            raise ValueError("depth noise incidence_max_deg must be in (0, 90) degrees")
+        if len(self.intrinsics) != 4 or not all(float(v) > 0 for v in self.intrinsics[:2]):
+            raise ValueError("depth noise intrinsics must be (fx, fy, cx, cy) with fx, fy > 0")
 
-    def apply(self, depth_mm: NDArray, rng: np.random.Generator) -> NDArray[np.uint16]:
-        """Ideal depth (float mm, 0/NaN = no return) → a noisy uint16 Kinect frame."""
+    def incidence(self, depth_mm: NDArray,
+                  intrinsics: tuple[float, float, float, float] | None = None) -> NDArray:
+        """Incidence angle (rad) per pixel of an ideal depth image: the angle between the line
+        of sight and the surface normal from the back-projected neighbours; 0 where a
+        neighbour is missing or across a depth edge (those pixels are flying pixels' business)."""
+        fx, fy, cx, cy = intrinsics if intrinsics is not None else self.intrinsics
+        z = np.nan_to_num(np.asarray(depth_mm, dtype=np.float64), nan=0.0)
+        h, w = z.shape
+        # back-projected points (x, y, z) and their central differences along u and along v
+        xu = ((np.arange(w, dtype=float) - cx) / fx)[None, :]
+        yv = ((np.arange(h, dtype=float) - cy) / fy)[:, None]
+        x, y = xu * z, yv * z
+        a = [np.zeros_like(z) for _ in range(3)]
+        b = [np.zeros_like(z) for _ in range(3)]
+        for q, c in zip((x, y, z), range(3), strict=True):
+            a[c][:, 1:-1] = q[:, 2:] - q[:, :-2]
+            b[c][1:-1] = q[2:] - q[:-2]
+        n = (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+        nn = np.sqrt(n[0] ** 2 + n[1] ** 2 + n[2] ** 2)
+        pn = np.sqrt(x ** 2 + y ** 2 + z ** 2)
+        cos = np.abs(n[0] * x + n[1] * y + n[2] * z) / np.maximum(nn * pn, 1e-12)
+        theta = np.arccos(np.clip(cos, 0.0, 1.0))
+        valid = z > 0
+        ok = np.zeros_like(valid)
+        ok[1:-1, 1:-1] = (valid[1:-1, 1:-1] & valid[1:-1, 2:] & valid[1:-1, :-2]
+                          & valid[2:, 1:-1] & valid[:-2, 1:-1])
+        jump = np.zeros_like(valid)
+        # an edge is where the one-sided slopes disagree (a step), not a steep slope: a plane
+        # seen at 80° has 17 mm per pixel at 1.1 m on both sides and keeps its angle
+        mid = z[1:-1, 1:-1]
+        jump[1:-1, 1:-1] = ((np.abs(z[1:-1, 2:] + z[1:-1, :-2] - 2 * mid) > self.edge_jump)
+                            | (np.abs(z[2:, 1:-1] + z[:-2, 1:-1] - 2 * mid) > self.edge_jump))
+        return np.where(ok & ~jump & (nn > 0), theta, 0.0)
+
+    def sigma(self, z_mm: NDArray, theta: NDArray | float = 0.0) -> NDArray:
+        """Axial σ (mm) at depth ``z_mm`` and incidence ``theta`` (rad): range term + angle
+        term (module doc)."""
+        zm = np.asarray(z_mm, dtype=np.float64) / 1000.0
+        th = np.minimum(np.asarray(theta, dtype=np.float64), np.radians(self.incidence_max_deg))
+        angle = th ** 2 / (np.pi / 2 - th) ** 2
+        return np.asarray(self.sigma_at_1m * zm ** 2
+                          + self.sigma_incidence * np.abs(zm) ** 1.5 * angle)
+
+    def apply(self, depth_mm: NDArray, rng: np.random.Generator,
+              intrinsics: tuple[float, float, float, float] | None = None
+              ) -> NDArray[np.uint16]:
+        """Ideal depth (float mm, 0/NaN = no return) → a noisy uint16 Kinect frame
+        (``intrinsics``: the camera's (fx, fy, cx, cy) for the incidence; default Kinect v2's)."""
         z = np.nan_to_num(np.asarray(depth_mm, dtype=np.float64), nan=0.0)
         valid = z > 0
+        theta = (self.incidence(z, intrinsics) if self.sigma_incidence > 0
+                 else np.zeros(z.shape))
         out = z.copy()
         if self.flying > 0:
             # Flying pixels: where the 3x3 neighbourhood spans a big jump, report a blend.
@@ -63,8 +132,7 @@ class DepthNoise:
             pick = edge & (rng.random(z.shape) < self.flying)
             t = rng.random(z.shape)
             out = np.where(pick, zmin + t * (zmax - zmin), out)
-        sigma = self.sigma_at_1m * (out / 1000.0) ** 2
-        out = out + rng.standard_normal(z.shape) * sigma
+        out = out + rng.standard_normal(z.shape) * self.sigma(out, theta)
         invalid = ~valid | (out < self.min_range) | (out > self.max_range)
         if self.dropout > 0:
             invalid |= rng.random(z.shape) < self.dropout

@@ -200,7 +200,8 @@ class Renderer:
         return depth
 
     def depth(self, view: SceneView, rng: np.random.Generator) -> NDArray[np.uint16]:
-        return self.noise.apply(self.ideal_depth(view), rng)
+        cam = self.camera
+        return self.noise.apply(self.ideal_depth(view), rng, (cam.fx, cam.fy, cam.cx, cam.cy))
 
     def color_jpeg(self, view: SceneView) -> NDArray[np.uint8]:
         cam = self.color_rays

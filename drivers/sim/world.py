@@ -17,10 +17,11 @@ Model
 - **Camera** (``render.py``): rays of ``policies.camera.CameraModel`` (Kinect v2 depth
   intrinsics, 512×424, mounted 1100 mm above the table) cast onto the table and the height
   field; the gripper drawn as a 60 mm disc 140 mm above the TCP when it is over the table
-  (home, x = 350, is off the table and out of the picture); ``DepthNoise`` adds
-  range-dependent noise, dropouts, holes and flying pixels. The reference image is the empty
-  table with its own noise. Colour: 960×540 JPEG from a co-located camera with Kinect v2
-  colour intrinsics (fx 1081 px at 1920), a green head (paler at the root) on a grey table.
+  (home, x = 350, is off the table and out of the picture); ``DepthNoise`` adds noise
+  growing with range and incidence angle (Fankhauser et al. 2015), dropouts, holes and
+  flying pixels. The reference image is the empty table with its own noise. Colour: 960×540
+  JPEG from a co-located camera with Kinect v2 colour intrinsics (fx 1081 px at 1920), a
+  green head (paler at the root) on a grey table.
 - **Arm** (``arm.py``): straight-line moves at ≤ 1000 mm/s and ≤ 2 rad/s, workspace limits
   (reach 905 mm, radius ≥ 150 mm, z ≤ 1000 mm), a protective stop on a limit at once or where
   the TCP/fingertips would pass below the table; a stopped arm refuses moves until reset.

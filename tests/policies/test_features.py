@@ -383,12 +383,16 @@ def _noisier(k: float) -> DepthNoise:
     """The sim Kinect's artefacts k times over: noise σ, dropouts, holes; flying pixels on
     every other depth-edge pixel or more."""
     base = DepthNoise()
-    return DepthNoise(sigma_at_1m=k * base.sigma_at_1m, dropout=min(0.3, k * base.dropout),
+    return DepthNoise(sigma_at_1m=k * base.sigma_at_1m, sigma_incidence=k * base.sigma_incidence,
+                      dropout=min(0.3, k * base.dropout),
                       holes=int(k * base.holes), flying=min(1.0, base.flying * (1 + k) / 2))
 
 
+# 3x: 3.7 mm, 1.5°, 2.7 % / 5.7 % with range-only noise; 2.9 mm, 2.7°, 2.1 % / 6.9 % since
+# the noise grows with incidence (drivers/sim/depth_noise.py: the flanks' σ up ~1.7x), so the
+# 3x bounds on θ and width were widened from 2.5° / 6 % (5x: 5.8 mm, 3.0°, 11.7 % / 8.7 %)
 @pytest.mark.parametrize(("k", "centroid_mm", "theta_deg", "rel"),
-                         [(3.0, 4.0, 2.5, 0.06), (5.0, 10.0, 4.0, 0.12)])
+                         [(3.0, 4.0, 3.5, 0.08), (5.0, 10.0, 4.0, 0.12)])
 def test_noisier_sensor_still_gives_a_state(k: float, centroid_mm: float, theta_deg: float,
                                             rel: float) -> None:
     """Three and five times today's depth noise, holes and flying pixels: no frame refused as
