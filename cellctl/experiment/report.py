@@ -75,22 +75,36 @@ def filter_lines(res: dict[str, Any]) -> list[str]:
     return lines
 
 
-def sweep_lines(rows: list[dict[str, Any]], kind: str) -> list[str]:
+def sweep_lines(rows: list[dict[str, Any]], kind: str,
+                centroid: dict[str, Any] | None = None) -> list[str]:
+    """One row per point and filter, the constant-threshold baseline's row after each point's
+    filters, and the centroid rule's one run (the same on every point) as the last row."""
     head = "share inconsistent" if kind == "contamination" else "demonstrations"
     lines = [f"| {head} | filter | R² position | R² orientation | R² pressure | precision | "
              "recall | success (supervisor) |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+
+    def succ(r: dict[str, Any]) -> str:
+        if "success_rate" not in r:
+            return "—"
+        return (f"{r['successes']}/{r['n_trials']} ({_pct(r['success_rate'])}), "
+                f"{r['bruised']} bruised")
+
     for r in rows:
         x = f"{r['share']:.0%} ({r['planted']})" if kind == "contamination" else str(r["n_demos"])
-        succ = (f"{r['successes']}/{r['n_trials']} ({_pct(r['success_rate'])})"
-                if "success_rate" in r else "—")
         p = f"{r['precision']:.2f}" if "precision" in r else "—"
         rc = f"{r['recall']:.2f}" if "recall" in r else "—"
+        name = r["filter"]
+        if "spt" in r and "pose_of" in r:
+            name = f"{name} ({r['pose_of']}'s pose, {r['spt']:.1f})"
 
-        def g(name: str, row: dict[str, Any] = r) -> str:
-            v = row["r2"].get(name)
+        def g(key: str, row: dict[str, Any] = r) -> str:
+            v = row.get("r2", {}).get(key)
             return "—" if v is None else f"{v:.3f}"
-        lines.append(f"| {x} | {r['filter']} | {g('position')} | {g('orientation')} | "
-                     f"{g('pressure')} | {p} | {rc} | {succ} |")
+        lines.append(f"| {x} | {name} | {g('position')} | {g('orientation')} | "
+                     f"{g('pressure')} | {p} | {rc} | {succ(r)} |")
+    if centroid is not None and rows:
+        lines.append(f"| every point | baseline: centroid rule ({centroid['spt']:.1f}; learns "
+                     f"nothing, run once) | — | — | — | — | — | {succ(centroid)} |")
     return lines
 
 
@@ -130,17 +144,22 @@ def plots(res: dict[str, Any], out: Path) -> list[str]:
         for method in sorted({r["filter"] for r in rows}):
             rr = sorted((r for r in rows if r["filter"] == method), key=lambda r: r[xkey])
             xs = [r[xkey] for r in rr]
-            axes[0].plot(xs, [r["r2"].get("pressure") for r in rr], "o-",
-                         label=f"{method}: pressure")
-            axes[0].plot(xs, [r["r2"].get("orientation") for r in rr], "s--",
-                         label=f"{method}: orientation")
-            if method != "none":
+            if "r2" in rr[0]:  # a trained policy (the baseline rows have no Table I)
+                axes[0].plot(xs, [r["r2"].get("pressure") for r in rr], "o-",
+                             label=f"{method}: pressure")
+                axes[0].plot(xs, [r["r2"].get("orientation") for r in rr], "s--",
+                             label=f"{method}: orientation")
+            if method != "none" and "r2" in rr[0]:
                 axes[1].plot(xs, [r.get("precision") for r in rr], "o-",
                              label=f"{method}: precision")
                 axes[1].plot(xs, [r.get("recall") for r in rr], "s--", label=f"{method}: recall")
             if has_success:
-                axes[2].plot(xs, [100 * r.get("success_rate", 0.0) for r in rr], "o-",
-                             label=method)
+                axes[2].plot(xs, [100 * r.get("success_rate", 0.0) for r in rr],
+                             "o-" if "r2" in rr[0] else "D:", label=method)
+        centroid = res["sweeps"].get("centroid")
+        if has_success and centroid is not None:
+            axes[2].axhline(100 * centroid["success_rate"], color="k", ls="--", lw=1,
+                            label="baseline: centroid rule (once)")
         axes[0].set_ylabel("R² vs the teacher's intent")
         axes[1].set_ylabel("filter precision / recall")
         if has_success:
@@ -173,6 +192,26 @@ def verdict_lines(res: dict[str, Any]) -> list[str]:
                      f"{gap:+.0f} points from it (target ≥ +15)."
                      + ("" if gap >= 15 else " **Learning does not beat the baselines by the "
                         "target margin on this test bed.**"))
+    sw = res.get("sweeps", {})
+    gaps: list[str] = []
+    for kind in ("contamination", "demos"):
+        pts: dict[tuple[float, int], dict[str, float]] = {}
+        for r in sw.get(kind, []):
+            if "success_rate" in r:
+                pts.setdefault((r["share"], r["n_demos"]), {})[r["filter"]] = r["success_rate"]
+        for (share, n), by in pts.items():
+            if "residual" not in by:
+                continue
+            best = max([v for k, v in by.items() if k.startswith("baseline")]
+                       + ([sw["centroid"]["success_rate"]] if sw.get("centroid") else []),
+                       default=None)
+            if best is not None:
+                where = f"{share:.0%}" if kind == "contamination" else f"{n} demos"
+                gaps.append(f"{where} {100 * (by['residual'] - best):+.0f}")
+    if gaps:
+        lines.append("- Sweeps through the supervisor, learned (residual filter) minus the best "
+                     "no-learning baseline on the same heads and poses, in points: "
+                     + ", ".join(gaps) + ".")
     tab = res["table_i"]
     if "residual" in tab and "none" in tab:
         ahead = [g for g in GROUPS if (tab["residual"]["groups"][g]["r2_mean"] or -9)
@@ -220,11 +259,13 @@ def write_report(res: dict[str, Any], out: Path) -> Path:
         "![Fig. 7](fig7_per_lettuce.png)" if "fig7_per_lettuce.png" in files else "", "",
         "## Sweeps", "",
         "### Share of inconsistent demonstrations", "",
-        *sweep_lines(res["sweeps"].get("contamination", []), "contamination"), "",
+        *sweep_lines(res["sweeps"].get("contamination", []), "contamination",
+                     res["sweeps"].get("centroid")), "",
         "![contamination](sweep_contamination.png)" if "sweep_contamination.png" in files
         else "", "",
         "### Number of demonstrations", "",
-        *sweep_lines(res["sweeps"].get("demos", []), "demos"), "",
+        *sweep_lines(res["sweeps"].get("demos", []), "demos", res["sweeps"].get("centroid")),
+        "",
         "![demos](sweep_demos.png)" if "sweep_demos.png" in files else "", "",
     ]
     path = out / "report.md"

@@ -56,6 +56,8 @@ Array = NDArray[np.float64]
 Echo = Callable[[str], None]
 #: the three ways Algorithm 1 is trained: our residual filter, eq. 3 as published, none
 FILTERS = ("residual", "eq3", "none")
+#: the sweeps' constant-threshold baseline row (its "filter" key: no filter is trained for it)
+CONSTANT_ROW = "baseline: constant threshold"
 #: the Fig. 7 rows: key → the name the report gives it
 FIG7 = {"residual": "learned (residual filter)", "eq3": "learned (eq. 3)",
         "none": "learned (no filter)", "constant": "baseline: constant threshold",
@@ -121,7 +123,7 @@ class StudyConfig:
         """A few minutes on 2 cores for CI: same structure, small numbers."""
         base: dict[str, Any] = dict(n_demos=120, test_heads=3, poses=2, eval_scenes=40,
                                     sweep_contamination=(0.0, 0.2), sweep_demos=(60, 120),
-                                    sweep_heads=0, sweep_filters=("residual", "none"))
+                                    sweep_heads=2, sweep_filters=("residual", "none"))
         base.update(kw)
         return cls(**base)
 
@@ -267,7 +269,7 @@ def run_study(cfg: StudyConfig, out: Path, echo: Echo = print) -> dict[str, Any]
             echo(f"Fig. 7 protocol, {name}: {len(schedule)} cycles through the supervisor …")
             rows = _trials(pol, schedule, cfg, echo, name)
             res["fig7"][name] = {**tally(rows), "trials": trials_json(rows)}
-        res["sweeps"] = sweeps(cfg, tmp, states, intended, echo)
+        res["sweeps"] = sweeps(cfg, tmp, states, intended, echo, spt)
     res["seconds"] = round(time.perf_counter() - t_start, 1)
     (out / "results.json").write_text(json.dumps(res, indent=1, default=_json) + "\n")
     report_mod.write_report(res, out)
@@ -275,23 +277,37 @@ def run_study(cfg: StudyConfig, out: Path, echo: Echo = print) -> dict[str, Any]
     return res
 
 
-def sweeps(cfg: StudyConfig, tmp: Path, states: Array, intended: Array, echo: Echo
-           ) -> dict[str, Any]:
-    """Table I, filter precision/recall and (with sweep_heads) success per point."""
+def sweeps(cfg: StudyConfig, tmp: Path, states: Array, intended: Array, echo: Echo,
+           spt: float | None = None) -> dict[str, Any]:
+    """Table I, filter precision/recall and (with sweep_heads) success per point, beside the
+    no-learning baselines on the same heads and poses (one seeded schedule for every point):
+    the constant-threshold baseline per point (the pose of the point's first filter, one
+    threshold: the point's consistent demonstrations' median), and the centroid rule once —
+    it learns nothing from the demonstrations, so one run is its line on every point (its
+    threshold ``spt``, the main teaching's median, as in Fig. 7)."""
     sched = (Schedule.make(cfg.sweep_heads, cfg.sweep_poses, World().cfg.pick_area,
                            cfg.seed + 7) if cfg.sweep_heads > 0 else None)
-    out: dict[str, Any] = {"contamination": [], "demos": []}
+    out: dict[str, Any] = {"contamination": [], "demos": [], "centroid": None}
     points = ([("contamination", c, cfg.n_demos) for c in cfg.sweep_contamination]
               + [("demos", cfg.inconsistent, n) for n in cfg.sweep_demos])
+    if sched is not None and points:
+        c_spt = spt if spt is not None else 50.0
+        echo(f"sweep baseline: centroid rule (threshold {c_spt:.1f}), once for every point …")
+        t = tally(_trials(CentroidRule(c_spt), sched, cfg, echo, "sweep centroid rule"))
+        out["centroid"] = {"spt": c_spt, "success_rate": t["success_rate"],
+                           "successes": t["successes"], "n_trials": t["n"],
+                           "bruised": t["bruised"]}
     for i, (kind, share, n) in enumerate(points):
         taught = teach(cfg, n, share, seed_offset=10 + i)
+        planted = int(sum(lb != "consistent" for lb in taught.labels))
+        first: Any = None
         for method in cfg.sweep_filters:
             echo(f"sweep {kind}: {n} demonstrations, {share:.0%} inconsistent, {method} …")
             pol, rep = train_policy(taught, method, tmp / f"sweep-{i}-{method}", cfg.seed)
+            first = pol if first is None else first
             tab = table_i(pol, states, intended)
             row: dict[str, Any] = {
-                "share": share, "n_demos": n, "filter": method,
-                "planted": int(sum(lb != "consistent" for lb in taught.labels)),
+                "share": share, "n_demos": n, "filter": method, "planted": planted,
                 "r2": {g: v["r2_mean"] for g, v in tab["groups"].items()},
                 "r2_overall": tab["overall"]["r2_mean"],
                 "orientation_error_deg": tab["orientation_error_deg"]["median"],
@@ -304,6 +320,16 @@ def sweeps(cfg: StudyConfig, tmp: Path, states: Array, intended: Array, echo: Ec
                 row.update({"success_rate": t["success_rate"], "successes": t["successes"],
                             "n_trials": t["n"], "bruised": t["bruised"]})
             out[kind].append(row)
+        if sched is not None and first is not None:
+            p_spt = median_threshold(taught.demos.actions, taught.labels)
+            base = ConstantThreshold(first, p_spt)
+            rows = _trials(base, sched, cfg, echo, f"{kind} {share:.0%}/{n} constant")
+            t = tally(rows)
+            out[kind].append({
+                "share": share, "n_demos": n, "filter": CONSTANT_ROW, "planted": planted,
+                "pose_of": cfg.sweep_filters[0], "spt": p_spt,
+                "success_rate": t["success_rate"], "successes": t["successes"],
+                "n_trials": t["n"], "bruised": t["bruised"]})
     return out
 
 
@@ -321,5 +347,5 @@ def quick_config(**kw: Any) -> StudyConfig:
     return StudyConfig.quick(**kw)
 
 
-__all__ = ["FILTERS", "StudyConfig", "intent_set", "quick_config", "run_study", "table_i",
-           "teach"]
+__all__ = ["CONSTANT_ROW", "FILTERS", "StudyConfig", "intent_set", "quick_config", "run_study",
+           "table_i", "teach"]

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from cellctl.experiment.baselines import CentroidRule
-from cellctl.experiment.study import StudyConfig, run_study
+from cellctl.experiment.study import CONSTANT_ROW, StudyConfig, run_study
 from cellctl.experiment.trials import CAUSES, Schedule, failure_cause
 from drivers.sim.config import WorldConfig
 from policies.consistency import precision_recall
@@ -25,7 +25,7 @@ def study(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     # smaller than --quick (the default suite's budget): the structure is the same
     cfg = StudyConfig.quick(n_demos=60, test_heads=2, poses=1, eval_scenes=20,
                             sweep_contamination=(0.2,), sweep_demos=(),
-                            sweep_filters=("residual", "none"))
+                            sweep_filters=("residual", "none"), sweep_heads=1)
     lines: list[str] = []
     res = run_study(cfg, out, lines.append)
     assert any("Fig. 7 protocol" in line for line in lines)  # progress was reported
@@ -67,9 +67,35 @@ def test_quick_study_writes_a_report_whose_numbers_come_from_the_run(study: tupl
     assert (p, r) == pytest.approx((f["precision"], f["recall"]))
     assert re.search(rf"\| residual \| {f['planted']} \| {f['rejected']} \| {f['caught']} \| "
                      rf"{p:.2f} \| {r:.2f} \|", md)
-    # Table I rows exist for the three trainings and a sweep row per point and filter
+    # Table I rows exist for the three trainings and a sweep row per point and filter, the
+    # constant-threshold baseline's beside them, the centroid rule once for every point
     assert {"residual", "eq3", "none"} <= set(res["table_i"])
-    assert len(res["sweeps"]["contamination"]) == 2 and res["sweeps"]["demos"] == []
+    sw = res["sweeps"]
+    assert [r["filter"] for r in sw["contamination"]] == ["residual", "none", CONSTANT_ROW]
+    assert sw["demos"] == []
+    for r in [*sw["contamination"], sw["centroid"]]:
+        assert r["n_trials"] == 1 and r["successes"] in (0, 1)
+        assert r["success_rate"] == r["successes"] / r["n_trials"]
+    base = sw["contamination"][2]
+    assert base["spt"] > 0 and "r2" not in base and base["pose_of"] == "residual"
+    assert sw["centroid"]["spt"] == pytest.approx(res["baselines"]["constant_spt"])
+    assert (f"| {base['share']:.0%} ({base['planted']}) | {CONSTANT_ROW} (residual's pose, "
+            f"{base['spt']:.1f}) | — | — | — | — | — | {base['successes']}/1 ") in md
+    assert (f"| every point | baseline: centroid rule ({sw['centroid']['spt']:.1f}; learns "
+            f"nothing, run once) |") in md
+    assert "minus the best no-learning baseline" in md
+
+
+def test_quick_stays_within_a_few_minutes_of_cycles() -> None:
+    """``--quick`` is the CI size: count what it runs through the supervisor (each cycle ~2–4 s
+    of wall time on the loaded 2-core machine, each run of the cell ~3 s to start)."""
+    cfg = StudyConfig.quick()
+    fig7 = len(cfg.fig7_policies) * cfg.test_heads * cfg.poses
+    points = len(cfg.sweep_contamination) + len(cfg.sweep_demos)
+    runs = points * (len(cfg.sweep_filters) + 1) + 1  # + the constant per point, the centroid
+    sweep = runs * cfg.sweep_heads * cfg.sweep_poses
+    assert cfg.sweep_heads > 0  # the sweeps' baselines run in --quick too
+    assert fig7 + sweep <= 70 and len(cfg.fig7_policies) + runs <= 20
 
 
 def test_schedule_is_the_same_for_every_policy_and_inside_the_pick_area() -> None:
