@@ -14,6 +14,11 @@ late, the p95 as a ratio to the lowest rate's p95 measured in the same run (the 
 the sim rate achieved, and the recording's closes checked independently
 (tests/cellctl/ceiling_check.py: peak raw value vs the ceiling, problems). Without ``--model``
 a small policy is trained first from direct demonstrations (``cellctl.teach.direct``).
+
+The learned policy's successes are printed beside a no-learning baseline run in the same
+bench: the centroid rule with one constant threshold (``cellctl.experiment.baselines``) on
+``--cycles`` scheduled unseen heads at the lowest rate (its own scenes: a few cycles say little
+either way; ``cellctl experiment paper`` compares both on the same 70 scenes).
 """
 
 from __future__ import annotations
@@ -43,6 +48,9 @@ def _timed_step(self: Any, s: Any, now: float | None = None) -> int:
 
 
 bridge_mod.CloseRun.step = _timed_step  # type: ignore[method-assign]
+
+
+BASELINE_SPT = 56.8  # counts: the study's constant (the consistent demonstrations' median)
 
 
 def train_small(out: Path) -> Path:
@@ -77,6 +85,17 @@ async def one_rate(model: Path, rate: float, cycles: int, data_dir: Path) -> dic
             "peak": max(r.peak for r in reps), "problems": sum(len(r.problems) for r in reps)}
 
 
+def baseline(rate: float, cycles: int) -> str:
+    """The centroid rule (no learning) through the same embedded cell: successes/cycles."""
+    from cellctl.experiment.baselines import CentroidRule
+    from cellctl.experiment.trials import Schedule, run_trials, tally
+    from drivers.sim.config import WorldConfig
+
+    sched = Schedule.make(min(cycles, 14), 1 + (cycles - 1) // 14, WorldConfig().pick_area, 0)
+    t = tally(asyncio.run(run_trials(CentroidRule(BASELINE_SPT), sched, rate=rate)))
+    return f"{t['successes']}/{t['n']} ({t['bruised']} bruised)"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--rates", type=float, nargs="+", default=[2.0, 5.0, 10.0])
@@ -88,6 +107,7 @@ def main() -> None:
         model = args.model or train_small(Path(tmp) / "model")
         rows = [asyncio.run(one_rate(model, r, args.cycles, Path(tmp) / f"r{r:g}"))
                 for r in sorted(args.rates)]
+        base_ok = baseline(rows[0]["rate"], args.cycles)
     base = rows[0]["p95"]
     print("bridge sample age during closes (sim ms); baseline = rate "
           f"{rows[0]['rate']:g} p95 {base:.1f} ms")
@@ -97,6 +117,9 @@ def main() -> None:
               f"  p95/baseline {r['p95'] / max(base, 1e-9):5.2f}  successes {r['ok']}"
               f"  wall {r['wall']:.0f} s  ran at {r['ran']:.1f}x  closes {r['closes']}: peak "
               f"raw {r['peak']:.0f} (ceiling 100), problems {r['problems']}")
+    print(f"baseline, same run: centroid rule (no learning, threshold {BASELINE_SPT}) at rate "
+          f"{rows[0]['rate']:g} on scheduled unseen heads (1 pose each up to 14): successes "
+          f"{base_ok}")
 
 
 if __name__ == "__main__":
