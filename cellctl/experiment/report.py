@@ -91,8 +91,9 @@ def sweep_lines(rows: list[dict[str, Any]], kind: str,
 
     for r in rows:
         x = f"{r['share']:.0%} ({r['planted']})" if kind == "contamination" else str(r["n_demos"])
-        p = f"{r['precision']:.2f}" if "precision" in r else "—"
-        rc = f"{r['recall']:.2f}" if "recall" in r else "—"
+        caught = "precision" in r and r["planted"] > 0  # nothing planted: nothing to score
+        p = f"{r['precision']:.2f}" if caught else "—"
+        rc = f"{r['recall']:.2f}" if caught else "—"
         name = r["filter"]
         if "spt" in r and "pose_of" in r:
             name = f"{name} ({r['pose_of']}'s pose, {r['spt']:.1f})"
@@ -150,9 +151,11 @@ def plots(res: dict[str, Any], out: Path) -> list[str]:
                 axes[0].plot(xs, [r["r2"].get("orientation") for r in rr], "s--",
                              label=f"{method}: orientation")
             if method != "none" and "r2" in rr[0]:
-                axes[1].plot(xs, [r.get("precision") for r in rr], "o-",
-                             label=f"{method}: precision")
-                axes[1].plot(xs, [r.get("recall") for r in rr], "s--", label=f"{method}: recall")
+                # nothing planted: nothing to score (a gap, not a 0)
+                axes[1].plot(xs, [r.get("precision") if r["planted"] else None for r in rr],
+                             "o-", label=f"{method}: precision")
+                axes[1].plot(xs, [r.get("recall") if r["planted"] else None for r in rr], "s--",
+                             label=f"{method}: recall")
             if has_success:
                 axes[2].plot(xs, [100 * r.get("success_rate", 0.0) for r in rr],
                              "o-" if "r2" in rr[0] else "D:", label=method)
@@ -177,15 +180,15 @@ def plots(res: dict[str, Any], out: Path) -> list[str]:
 
 def verdict_lines(res: dict[str, Any]) -> list[str]:
     fig7 = res["fig7"]
-    if LEARNED not in fig7:
-        return []
-    learned = fig7[LEARNED]
+    lines: list[str] = []
+    learned = fig7.get(LEARNED)
     base = {n: t for n, t in fig7.items() if n.startswith("baseline")}
     best_name = max(base, key=lambda n: base[n]["success_rate"]) if base else None
-    lines = [f"- Learned policy (residual filter) through the full supervisor: "
-             f"{learned['successes']}/{learned['n']} ({_pct(learned['success_rate'])}), "
-             f"{learned['bruised']} bruised (target ≥ 90 %, 0 bruised)."]
-    if best_name is not None:
+    if learned is not None:
+        lines.append(f"- Learned policy (residual filter) through the full supervisor: "
+                     f"{learned['successes']}/{learned['n']} ({_pct(learned['success_rate'])}), "
+                     f"{learned['bruised']} bruised (target ≥ 90 %, 0 bruised).")
+    if learned is not None and best_name is not None:
         gap = 100 * (learned["success_rate"] - base[best_name]["success_rate"])
         lines.append(f"- Best no-learning baseline: {best_name}, "
                      f"{_pct(base[best_name]['success_rate'])}; the learned policy is "
