@@ -32,7 +32,7 @@ Model
   most 4·z: the rim lifts off it, so a sensor the rigid fingers sweep through the table comes
   back up pressing gradually, not by a leap); raw counts = offset (σ 1.5)
   + noise (σ 0.7) + pressure, rounded, clipped at 127; a finger stops advancing where its
-  contact force (0.08 N per count) reaches a 40 N stall, so pressure keeps rising while a
+  contact force (0.1 N per count) reaches a 40 N stall, so pressure keeps rising while a
   close lasts. A head on the table slides ≤ 25 mm along the closing axis until the fingers'
   push balances the thumb's (self-centring). One sample per 25 ms tick (ReFlex: 40 Hz).
 - **Outcome**: when the arm is commanded up while the fingers touch the head, the grip is
