@@ -294,9 +294,7 @@ def sweeps(cfg: StudyConfig, tmp: Path, states: Array, intended: Array, echo: Ec
         c_spt = spt if spt is not None else 50.0
         echo(f"sweep baseline: centroid rule (threshold {c_spt:.1f}), once for every point …")
         t = tally(_trials(CentroidRule(c_spt), sched, cfg, echo, "sweep centroid rule"))
-        out["centroid"] = {"spt": c_spt, "success_rate": t["success_rate"],
-                           "successes": t["successes"], "n_trials": t["n"],
-                           "bruised": t["bruised"]}
+        out["centroid"] = {"spt": c_spt, **_success(t)}
     for i, (kind, share, n) in enumerate(points):
         taught = teach(cfg, n, share, seed_offset=10 + i)
         planted = int(sum(lb != "consistent" for lb in taught.labels))
@@ -317,8 +315,7 @@ def sweeps(cfg: StudyConfig, tmp: Path, states: Array, intended: Array, echo: Ec
             if sched is not None:
                 rows = _trials(pol, sched, cfg, echo, f"{kind} {share:.0%}/{n} {method}")
                 t = tally(rows)
-                row.update({"success_rate": t["success_rate"], "successes": t["successes"],
-                            "n_trials": t["n"], "bruised": t["bruised"]})
+                row.update(_success(t))
             out[kind].append(row)
         if sched is not None and first is not None:
             p_spt = median_threshold(taught.demos.actions, taught.labels)
@@ -328,9 +325,14 @@ def sweeps(cfg: StudyConfig, tmp: Path, states: Array, intended: Array, echo: Ec
             out[kind].append({
                 "share": share, "n_demos": n, "filter": CONSTANT_ROW, "planted": planted,
                 "pose_of": cfg.sweep_filters[0], "spt": p_spt,
-                "success_rate": t["success_rate"], "successes": t["successes"],
-                "n_trials": t["n"], "bruised": t["bruised"]})
+                **_success(t)})
     return out
+
+
+def _success(t: dict[str, Any]) -> dict[str, Any]:
+    """A sweep row's success fields from a ``tally``."""
+    return {"success_rate": t["success_rate"], "successes": t["successes"],
+            "n_trials": t["n"], "bruised": t["bruised"]}
 
 
 def _json(o: Any) -> Any:

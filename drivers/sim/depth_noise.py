@@ -27,6 +27,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from policies.camera import KINECT_V2_DEPTH
+
 
 @dataclass
 class DepthNoise:
@@ -42,7 +44,9 @@ class DepthNoise:
     incidence_max_deg: float = 80.0
     # depth intrinsics (fx, fy, cx, cy, pixels) used to find the normals: Kinect v2's
     # (policies.camera.KINECT_V2_DEPTH); the sim camera passes its own
-    intrinsics: tuple[float, float, float, float] = (365.456, 365.456, 254.878, 205.395)
+    intrinsics: tuple[float, float, float, float] = (
+        float(KINECT_V2_DEPTH["fx"]), float(KINECT_V2_DEPTH["fy"]),
+        float(KINECT_V2_DEPTH["cx"]), float(KINECT_V2_DEPTH["cy"]))
     # share of pixels that drop out to 0 at random (isolated invalid pixels)
     dropout: float = 0.01
     # number of small invalid blobs (holes) per frame, each a few pixels across
@@ -84,7 +88,7 @@ class DepthNoise:
         x, y = xu * z, yv * z
         a = [np.zeros_like(z) for _ in range(3)]
         b = [np.zeros_like(z) for _ in range(3)]
-        for q, c in zip((x, y, z), range(3), strict=True):
+        for c, q in enumerate((x, y, z)):
             a[c][:, 1:-1] = q[:, 2:] - q[:, :-2]
             b[c][1:-1] = q[2:] - q[:-2]
         n = (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
