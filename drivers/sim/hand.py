@@ -6,8 +6,14 @@ as one rigid link pivoting at its knuckle (flex 0 = open, slightly splayed outwa
 as it closes), with 5 proximal sensors at 17–49 mm and 4 distal at 88–112 mm from the knuckle.
 
 Joint motion is event-driven: a command fixes (time, flex, velocity or target); the flex at a
-later time is computed from it, and a finger stops advancing where its contact force reaches the
-motor's stall force (found by bisection on the force the world computes) — no stepping loop. A
+later time is computed from it — no stepping loop. The motor drives each finger toward its free
+flex (where the command alone would put it) and the body stops it: a finger's flex is the
+largest one ≤ its free flex, reached from where it was without passing through the body, at
+which its summed contact force is ≤ the motor's stall force (found by bisection on the forces
+the world computes, with every finger where it is, so the head's slide between them counts).
+That holds in every phase, not only while a finger closes: a ReFlex finger is back-drivable
+through its tendon and motor, so a finger at rest or opening that the arm brings down onto a
+head, or that a slide pushes on, gives way (opens) until its force is back at the stall. A
 closing finger told to stop or slow down decelerates at ``deceleration`` rad/s² (travelling
 v²/2a further), so the sim can come to rest as late as a real motor does.
 """
@@ -29,6 +35,10 @@ FLEX_MIN = 0.0
 FLEX_MAX = 2.8  # rad, ReFlex flex travel
 PRESHAPE_MAX = 1.6  # rad
 STALL_STEP = 0.04  # rad: sweep resolution of the stall search (< a sensor's width)
+# passes of the give-way step: one finger opening moves the head's slide and so the others'
+# force; a few passes settle it (each pass only opens fingers, so it cannot oscillate)
+YIELD_PASSES = 4
+BISECT = 16  # halvings of a STALL_STEP bracket: 0.04 rad / 2¹⁶ < 1e-6 rad
 
 
 @dataclass(frozen=True)
@@ -73,23 +83,6 @@ class HandGeometry:
     def tips(self, pos: Array, rot: Array, flex: Array, preshape: float) -> Array:
         return self.knuckles(pos, rot) + self.finger_length * self.finger_dirs(rot, flex,
                                                                                 preshape)
-
-    def finger_points(self, finger: int, pos: Array, rot: Array, flex: float,
-                      preshape: float) -> Array:
-        """(9, 3) sensor positions of one finger at a given flex (the stall search's inner
-        loop: only that finger is computed)."""
-        d1, d2, d3 = rot[:, 2], rot[:, 0], rot[:, 1]
-        a, w = self.knuckle_offset, self.finger_spread
-        c, s = np.cos(preshape), np.sin(preshape)
-        if finger == 0:
-            knuckle, closing = pos + a * d2 + w * d3, -c * d2 - s * d3
-        elif finger == 1:
-            knuckle, closing = pos + a * d2 - w * d3, -c * d2 + s * d3
-        else:
-            knuckle, closing = pos - a * d2, d2
-        ang = self.splay - float(flex)
-        direction = np.cos(ang) * d1 - np.sin(ang) * closing
-        return knuckle[None, :] + np.asarray(self.sensors, float)[:, None] * direction[None, :]
 
 
 @dataclass
@@ -143,8 +136,9 @@ class _Joint:
         return self.free(t) < self.target - 1e-9
 
 
-# force(finger, flex, t) → summed contact force of that finger, N
-ForceFn = Callable[[int, float, float], float]
+# force(flex (3,), t) → summed contact force (N) of each finger (3,) with every finger at the
+# given flex at time t (one geometry for all three: the head's slide depends on them all)
+ForceFn = Callable[[Array, float], Array]
 
 
 @dataclass
@@ -160,63 +154,99 @@ class HandJoints:
     flex: list[_Joint] = field(default_factory=lambda: [_Joint() for _ in range(N_FINGERS)])
     pre: _Joint = field(default_factory=lambda: _Joint(lo=0.0, hi=PRESHAPE_MAX))
     generation: int = 0  # bumped on every command (invalidates cached contact states)
-    # per finger: (key, flex checked free of stall up to, stall flex or None)
-    _memo: list[tuple[object, float, float | None]] = field(
-        default_factory=lambda: [(None, 0.0, None) for _ in range(N_FINGERS)])
+    # (key, time, flex of each finger then): where the fingers were at the latest look under
+    # an unchanged static geometry, so a later look walks on from there, not from the command
+    _memo: tuple[object, float, Array] | None = None
 
     def flex_at(self, t: float, force: ForceFn, static_key: object = None
                 ) -> tuple[Array, Array]:
-        """Flex of each finger at ``t`` and whether it is stalled against the body.
+        """Flex of each finger at ``t`` and whether it is held at its stall by the body.
 
-        ``static_key`` (not None) says the geometry the force depends on does not change with
-        time under this key (arm at rest): then the sweep already checked is not walked again.
+        Each finger starts where it was (its flex at the last command, or at the latest look
+        while ``static_key`` — not None: the arm and head at rest under this key — is
+        unchanged) or at its free flex if that is less (opening); a finger whose free flex is
+        beyond its start walks on in small steps until its force reaches the stall; then any
+        finger pressed past its stall (the arm moved it onto the head, a slide pushed on it)
+        gives way to the largest flex at which its force is back at the stall.
         """
-        out = np.zeros(N_FINGERS)
+        free = np.array([j.free(t) for j in self.flex])
+        q = np.array([j.q0 for j in self.flex])
+        key = (static_key, self.generation)
+        memo = self._memo
+        if static_key is not None and memo is not None and memo[0] == key and memo[1] <= t:
+            q = memo[2].copy()
+        q = np.minimum(q, free)
         stalled = np.zeros(N_FINGERS, bool)
-        for k, j in enumerate(self.flex):
-            q = j.free(t)
-            if q > j.q0 + 1e-9:
-                start = j.q0
-                memo = self._memo[k]
-                key = (static_key, self.generation)
-                if static_key is not None and memo[0] == key:
-                    if memo[2] is not None and q >= memo[2]:
-                        out[k], stalled[k] = memo[2], True
-                        continue
-                    start = max(j.q0, min(memo[1], q))
-                # Walk the sweep in small steps so a finger cannot pass through the body
-                # between two evaluations; bisect the step where the force reaches the stall.
-                grid = np.append(np.arange(start, q, STALL_STEP), q)
-                prev = start
-                stall_q = None
-                for g in grid:
-                    if force(k, float(g), t) >= self.stall_force:
-                        lo, hi = prev, float(g)
-                        if force(k, lo, t) >= self.stall_force:
-                            q = lo
-                        else:
-                            for _ in range(16):  # 0.04 rad / 2¹⁶ < 1e-6 rad
-                                mid = 0.5 * (lo + hi)
-                                if force(k, mid, t) >= self.stall_force:
-                                    hi = mid
-                                else:
-                                    lo = mid
-                            q = lo
-                        stalled[k] = True
-                        stall_q = q
-                        break
-                    prev = float(g)
-                if static_key is not None:
-                    self._memo[k] = (key, q, stall_q)
-            out[k] = q
-        return out, stalled
+        stall = self.stall_force
+        for k in range(N_FINGERS):
+            if free[k] > q[k] + 1e-9:
+                q[k], stalled[k] = self._advance(k, q, float(free[k]), t, force)
+        for _ in range(YIELD_PASSES):
+            over = np.flatnonzero(force(q, t) > stall)
+            if over.size == 0:
+                break
+            for k in over.tolist():
+                q[k] = self._give_way(k, q, t, force)
+                stalled[k] = True
+        if static_key is not None:
+            self._memo = (key, t, q.copy())
+        return q, stalled
+
+    def _force_of(self, k: int, q: Array, qk: float, t: float, force: ForceFn) -> float:
+        trial = q.copy()
+        trial[k] = qk
+        return float(force(trial, t)[k])
+
+    def _advance(self, k: int, q: Array, q_free: float, t: float, force: ForceFn
+                 ) -> tuple[float, bool]:
+        """Finger ``k`` from ``q[k]`` toward ``q_free``: (flex, stalled). Walks the sweep in
+        small steps so a finger cannot pass through the body between two evaluations, and
+        bisects the step where the force reaches the stall."""
+        start, stall = float(q[k]), self.stall_force
+        prev = start
+        for g in np.append(np.arange(start, q_free, STALL_STEP), q_free):
+            if self._force_of(k, q, float(g), t, force) >= stall:
+                lo, hi = prev, float(g)
+                if lo == hi or self._force_of(k, q, lo, t, force) >= stall:
+                    return lo, True
+                for _ in range(BISECT):
+                    mid = 0.5 * (lo + hi)
+                    if self._force_of(k, q, mid, t, force) >= stall:
+                        hi = mid
+                    else:
+                        lo = mid
+                return lo, True
+            prev = float(g)
+        return q_free, False
+
+    def _give_way(self, k: int, q: Array, t: float, force: ForceFn) -> float:
+        """Largest flex ≤ ``q[k]`` at which finger ``k``'s force is ≤ the stall (the others
+        where they are): the back-driven finger opens until the body's push is back at the
+        motor's stall. At its open limit it can give no more (the arm is pressing the open
+        hand onto the head)."""
+        stall, lo_limit = self.stall_force, self.flex[k].lo
+        hi = float(q[k])
+        while True:
+            lo = max(lo_limit, hi - STALL_STEP)
+            if self._force_of(k, q, lo, t, force) <= stall:
+                break
+            if lo <= lo_limit:
+                return lo_limit
+            hi = lo
+        for _ in range(BISECT):
+            mid = 0.5 * (lo + hi)
+            if self._force_of(k, q, mid, t, force) <= stall:
+                lo = mid
+            else:
+                hi = mid
+        return lo
 
     def preshape_at(self, t: float) -> float:
         return self.pre.free(t)
 
-    def rebase(self, t: float, force: ForceFn) -> None:
+    def rebase(self, t: float, force: ForceFn, static_key: object = None) -> None:
         """Make ``t`` the new reference of every joint (keeps the motion, drops history)."""
-        q, stalled = self.flex_at(t, force)
+        q, stalled = self.flex_at(t, force, static_key)
         self.generation += 1
         for k, j in enumerate(self.flex):
             # a finger stalled against the body is at rest; one still slowing down goes on
@@ -224,16 +254,17 @@ class HandJoints:
             j.t0, j.q0 = t, float(q[k])
         self.pre.q0, self.pre.t0 = self.pre.free(t), t
 
-    def set_velocity(self, t: float, v: Array, force: ForceFn) -> None:
-        self.rebase(t, force)
+    def set_velocity(self, t: float, v: Array, force: ForceFn,
+                     static_key: object = None) -> None:
+        self.rebase(t, force, static_key)
         for k, j in enumerate(self.flex):
             j.velocity, j.target, j.decel = float(v[k]), None, self.deceleration
             if not 0.0 <= j.velocity < j.v_from:
                 j.v_from = j.velocity  # speeding up or opening: at once (the stop matters)
 
     def set_position(self, t: float, flex: Array, preshape: float, force: ForceFn,
-                     speed: float | None = None) -> None:
-        self.rebase(t, force)
+                     speed: float | None = None, static_key: object = None) -> None:
+        self.rebase(t, force, static_key)
         sp = self.position_speed if speed is None else speed
         for k, j in enumerate(self.flex):
             j.target, j.speed, j.velocity = float(np.clip(flex[k], FLEX_MIN, FLEX_MAX)), sp, 0.0
@@ -241,8 +272,8 @@ class HandJoints:
         self.pre.target = float(np.clip(preshape, 0.0, PRESHAPE_MAX))
         self.pre.speed = sp
 
-    def stop(self, t: float, force: ForceFn) -> None:
-        self.set_velocity(t, np.zeros(N_FINGERS), force)
+    def stop(self, t: float, force: ForceFn, static_key: object = None) -> None:
+        self.set_velocity(t, np.zeros(N_FINGERS), force, static_key)
         self.pre.target, self.pre.velocity = None, 0.0
 
     def reset(self, t: float) -> None:

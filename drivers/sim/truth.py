@@ -27,6 +27,18 @@ class Faults:
     stop_next_move: bool = False
 
 
+@dataclass(frozen=True)
+class Peak:
+    """Where and when a scene's highest pressure was (so a bruise explains itself)."""
+
+    value: float  # counts (true pressure before noise and clipping, or the reported reading)
+    t: float  # s on the world's clock
+    finger: int  # 0, 1 (the pair) or 2 (the thumb)
+    sensor: int  # 0–4 proximal, 5–8 distal (hand.HandGeometry.sensors)
+    world_state: str  # the head's state then: on_table | held | placed | dropped
+    closing: bool  # a finger was closing then (the hand's own flag, as in its samples)
+
+
 @dataclass
 class Truth:
     """Ground truth of the current scene (for tests, the sim teacher and evaluation)."""
@@ -51,6 +63,10 @@ class Truth:
     peak_pressure: float  # highest true per-sensor pressure so far this scene, counts
     events: list[tuple[float, str, str]] = field(default_factory=list)
     lettuce: Lettuce | None = None  # the full shape model
+    started: float = 0.0  # s on the world's clock: when the scene was placed
+    peak: Peak | None = None  # the highest true pressure so far this scene
+    # the highest raw reading the hand reported this scene (its samples, clipped at 127)
+    reading_peak: Peak | None = None
 
     @property
     def success(self) -> bool:

@@ -33,8 +33,12 @@ Model
   back up pressing gradually, not by a leap); raw counts = offset (σ 1.5)
   + noise (σ 0.7) + pressure, rounded, clipped at 127; a finger stops advancing where its
   contact force (0.1 N per count) reaches a 40 N stall, so pressure keeps rising while a
-  close lasts. A head on the table slides ≤ 25 mm along the closing axis until the fingers'
-  push balances the thumb's (self-centring). One sample per 25 ms tick (ReFlex: 40 Hz).
+  close lasts, and in every phase a finger pressed past its stall (the arm bringing it down
+  onto a head, the head's slide pushing on it, the other fingers outpushing it) is
+  back-driven open until its force is back at the stall; the stall check and the pressure
+  are one computation (``_contact_at``), the head's slide included. A head on the table
+  slides ≤ 25 mm along the closing axis until the fingers' push balances the thumb's
+  (self-centring). One sample per 25 ms tick (ReFlex: 40 Hz).
 - **Outcome**: when the arm is commanded up while the fingers touch the head, the grip is
   judged by a friction cone per contact: a contact with normal force N whose (effective)
   outward normal rises α above the horizontal lifts at most N·(μ·cos α − sin α) — fingers
@@ -72,9 +76,9 @@ from drivers.sim.arm import ArmModel, Motion
 from drivers.sim.config import WorldConfig
 from drivers.sim.hand import N_FINGERS, N_SENSORS, HandGeometry, HandJoints
 from drivers.sim.lettuce import Lettuce, LettucePose, make_batch
-from drivers.sim.physics import dose_rate, relaxed_capacity
+from drivers.sim.physics import balance_slide, dose_rate, relaxed_capacity
 from drivers.sim.render import Renderer, SceneView
-from drivers.sim.truth import Faults, GripEval, Truth
+from drivers.sim.truth import Faults, GripEval, Peak, Truth
 from policies.camera import CameraModel
 
 Array = NDArray[np.float64]
@@ -130,6 +134,9 @@ class World:
         self.bruised = False
         self.slipped = False
         self.peak_pressure = 0.0
+        self.peak: Peak | None = None  # where and when peak_pressure was
+        self.reading_peak: Peak | None = None  # the highest raw reading the hand reported
+        self.scene_started = 0.0
         self.dose = 0.0  # count·s of bruising pressure so far this scene (physics.dose_rate)
         self._dose_t: float | None = None
         self._lifted_at: float | None = None
@@ -138,6 +145,7 @@ class World:
         self.events: list[tuple[float, str, str]] = []
         self.last_grip: GripEval | None = None
         self._contact_cache: tuple[Any, Any] | None = None
+        self._contact_at_memo: tuple[Any, Any] | None = None
         self._flex_cache: tuple[Any, Array, Array] | None = None
         self._frame_seq = 0
         self._reference: DepthFrame | None = None
@@ -197,6 +205,8 @@ class World:
         self.state = "on_table"
         self.bruised = self.slipped = False
         self.peak_pressure = 0.0
+        self.peak = self.reading_peak = None
+        self.scene_started = t
         self.dose, self._dose_t, self._lifted_at = 0.0, None, None
         self._held_slide = None
         self.last_grip = None
@@ -235,34 +245,29 @@ class World:
 
     # ------------------------------------------------------------------ contact physics
 
+    def _static_key(self, t: float) -> object:
+        """What the fingers' contact geometry depends on besides their flex, when it does not
+        change with time (arm at rest), else None (see HandJoints.flex_at)."""
+        if self.arm.moving(t):
+            return None
+        down = self._down_at is not None and t >= self._down_at
+        return (self.scene, self.state, self.arm.seq, down)
+
     def _finger_state(self, t: float) -> tuple[Array, float]:
         key = (t, self.scene, self.state, self.arm.seq, self.joints.generation, self._down_at)
         if self._flex_cache is None or self._flex_cache[0] != key:
-            down = self._down_at is not None and t >= self._down_at
-            static = None if self.arm.moving(t) else (self.scene, self.state, self.arm.seq,
-                                                      down)
-            flex, stalled = self.joints.flex_at(t, self._force, static)
+            flex, stalled = self.joints.flex_at(t, self._finger_forces, self._static_key(t))
             self._flex_cache = (key, flex, stalled)
         return self._flex_cache[1].copy(), self.joints.preshape_at(t)
 
-    def _penetration(self, pts: Array, t: float) -> tuple[Array, Array, Array]:
-        lp = self.lettuce_pose(t)
-        if lp is None or self.lettuce is None:
-            z = np.zeros(pts.shape[:-1])
-            return z, np.zeros(pts.shape), z
-        q = lp.to_local(pts)
-        depth, n = self.lettuce.penetration_local(q)
-        return depth, lp.dir_to_base(n), q[..., 0]
-
-    def _force(self, finger: int, flex: float, t: float) -> float:
-        """Summed contact force (N) of one finger at a given flex, at time t."""
+    def _finger_forces(self, flex: Array, t: float) -> Array:
+        """Summed contact force (N) of each finger with the fingers at ``flex``, at time t: the
+        hand's stall check. The same contact as the pressure the sensors read and the head is
+        judged by (_contact_at, the head's slide included), so the two cannot disagree."""
         if self.lettuce is None:
-            return 0.0
-        pos, rot = self.arm.pose_at(t)
-        pts = self.geometry.finger_points(finger, pos, rot, flex, self.joints.preshape_at(t))
-        depth, _, u = self._penetration(pts, t)
-        p = self._pressure_of(self.lettuce.stiffness_at(u), depth)
-        return float(p.sum() * self.cfg.tactile.newton_per_count)
+            return np.zeros(N_FINGERS)
+        p = self._contact_at(t, np.asarray(flex, float), self.joints.preshape_at(t))[0]
+        return np.asarray(p.sum(axis=1) * self.cfg.tactile.newton_per_count)
 
     def _pressure_of(self, k: Array, depth: Array) -> Array:
         # Leaves compact as they are squeezed: the body stiffens with depth (doubles at
@@ -276,70 +281,64 @@ class World:
         return c[0], c[1], c[2]
 
     def _contact(self, t: float) -> tuple[Array, Array, Array, Array]:
-        """Pressure, normals, local u of the 27 sensors and the slide (3,) of a head on the
-        table: pushed by the first finger it slides along the closing axis (≤ max_slide)
-        until the fingers' push balances the thumb's, as a real head does."""
+        """:meth:`_contact_at` with the fingers where they are at ``t`` (cached per look)."""
         key = (t, self.scene, self.state, self.arm.seq, self.joints.generation, self._down_at)
         if self._contact_cache is not None and self._contact_cache[0] == key:
             return self._contact_cache[1]
+        flex, pre = self._finger_state(t)
+        out = self._contact_at(t, flex, pre)
+        self._contact_cache = (key, out)
+        return out
+
+    def _contact_at(self, t: float, flex: Array, pre: float
+                    ) -> tuple[Array, Array, Array, Array]:
+        """Pressure, normals, local u of the 27 sensors with the fingers at ``flex`` and the
+        slide (3,) of a head on the table: pushed by the first finger it slides along the
+        closing axis (≤ max_slide) until the fingers' push balances the thumb's, as a real
+        head does; a held head keeps the slide it had at lift-off."""
+        # the stall search's last evaluation is the pressure of the same look: keep one
+        lp0 = self._pose
+        key = (t, self.scene, self.state, self.arm.seq, self._down_at, self._falling,
+               None if lp0 is None else (lp0.x, lp0.y, lp0.yaw, lp0.z), flex.tobytes(), pre)
+        if self._contact_at_memo is not None and self._contact_at_memo[0] == key:
+            return self._contact_at_memo[1]
         zero = np.zeros((N_FINGERS, N_SENSORS))
         lt, lp = self.lettuce, self.lettuce_pose(t)
         if lt is None or lp is None:
-            out = (zero, np.zeros((N_FINGERS, N_SENSORS, 3)), zero, np.zeros(3))
-        else:
-            pos, rot = self.arm.pose_at(t)
-            flex, pre = self._finger_state(t)
-            pts = self.geometry.sensor_points(pos, rot, flex, pre)
-            q = lp.to_local(pts)
-            d, n_loc = lt.signed_depth_local(q)
-            n = lp.dir_to_base(n_loc)
-            u = q[..., 0]
-            k = lt.stiffness_at(u)
-            slide = np.zeros(3)
-            smax = self.cfg.tactile.max_slide
-            e3 = rot[:, 0].copy()
-            e3[2] = 0.0
-            ne = float(np.linalg.norm(e3))
-            if self.state == "on_table" and smax > 0 and ne > 1e-6 and np.any(d > -smax):
-                e3 /= ne
-
-                proj = n @ e3
-
-                def net(delta: float) -> float:  # push on the body along e (increasing)
-                    return float((k * np.clip(d + delta * proj, 0.0, None) * proj).sum())
-
-                delta = 0.0
-                if net(0.0) != 0.0:
-                    lo, hi = -smax, smax
-                    if net(lo) >= 0.0:
-                        delta = lo
-                    elif net(hi) <= 0.0:
-                        delta = hi
-                    else:
-                        for _ in range(30):
-                            mid = 0.5 * (lo + hi)
-                            if net(mid) > 0.0:
-                                hi = mid
-                            else:
-                                lo = mid
-                        delta = 0.5 * (lo + hi)
-                d = d + delta * proj
-                slide = delta * e3  # the body moved by δ along e
-            elif self._held_slide is not None and (
-                    self.state == "held" or self._falling):
-                # the slide it had at lift-off, carried with the tool (see _judge_lift), until
-                # the released head is down (it stays between the opening fingers till then)
-                delta, axis = self._held_slide
-                d = d + delta * (n @ (rot @ axis))
-            p = self._pressure_of(k, d)
-            out = (p, n, u, slide)
-        self._contact_cache = (key, out)
+            return zero, np.zeros((N_FINGERS, N_SENSORS, 3)), zero, np.zeros(3)
+        pos, rot = self.arm.pose_at(t)
+        pts = self.geometry.sensor_points(pos, rot, flex, pre)
+        q = lp.to_local(pts)
+        d, n_loc = lt.signed_depth_local(q)
+        n = lp.dir_to_base(n_loc)
+        u = q[..., 0]
+        k = lt.stiffness_at(u)
+        slide = np.zeros(3)
+        smax = self.cfg.tactile.max_slide
+        e3 = rot[:, 0].copy()
+        e3[2] = 0.0
+        ne = float(np.linalg.norm(e3))
+        if self.state == "on_table" and smax > 0 and ne > 1e-6 and np.any(d > -smax):
+            e3 /= ne
+            delta = balance_slide(k.ravel(), d.ravel(), (n @ e3).ravel(), smax)
+            d = d + delta * (n @ e3)
+            slide = delta * e3  # the body moved by δ along e
+        elif self._held_slide is not None and (
+                self.state == "held" or self._falling):
+            # the slide it had at lift-off, carried with the tool (see _judge_lift), until
+            # the released head is down (it stays between the opening fingers till then)
+            delta, axis = self._held_slide
+            d = d + delta * (n @ (rot @ axis))
+        out = (self._pressure_of(k, d), n, u, slide)
+        self._contact_at_memo = (key, out)
         return out
+
     def _update(self, t: float) -> Array:
         p, _, _ = self.true_pressure(t)
         mx = float(p.max()) if p.size else 0.0
         if mx > self.peak_pressure:
             self.peak_pressure = mx
+            self.peak = self._peak(p, t)
         lt, tc = self.lettuce, self.cfg.tactile
         if lt is not None and self._dose_t is not None and t > self._dose_t:
             # pressure held over time bruises too (physics.dose_rate), rectangle rule between
@@ -359,6 +358,10 @@ class World:
         self._carry_slip(t)
         self._fall_if_free(t, p)
         return p
+
+    def _peak(self, p: Array, t: float) -> Peak:
+        k, i = (int(x) for x in np.unravel_index(int(np.argmax(p)), p.shape))
+        return Peak(float(p[k, i]), float(t), k, i, self.state, bool(self.joints.closing(t)))
 
     def _fall_if_free(self, t: float, p: Array) -> None:
         """A released head falls to the table once the opening fingers have let go of it (no
@@ -472,7 +475,7 @@ class World:
             if np.any(p > self.cfg.tactile.contact_threshold):
                 self._judge_lift(t)
         # freeze the fingers' motion history at the command (their geometry changes now)
-        self.joints.rebase(t, self._force)
+        self.joints.rebase(t, self._finger_forces, self._static_key(t))
         flex, pre = self._finger_state(t)
         geo = self.geometry
 
@@ -569,7 +572,7 @@ class World:
 
         def apply(t: float) -> None:
             self._release_if_opening(t, bool(np.any(v < 0)))
-            self.joints.set_velocity(t, v, self._force)
+            self.joints.set_velocity(t, v, self._finger_forces, self._static_key(t))
         self.hand_command(self._t(t), lag, apply)
 
     def hand_position(self, flex: Array, preshape: float, t: float | None = None,
@@ -579,12 +582,13 @@ class World:
         def apply(t: float) -> None:
             cur, _ = self._finger_state(t)
             self._release_if_opening(t, bool(np.any(flex < cur - 0.05)))
-            self.joints.set_position(t, flex, preshape, self._force, speed)
+            self.joints.set_position(t, flex, preshape, self._finger_forces, speed,
+                                     self._static_key(t))
         self.hand_command(self._t(t), lag, apply)
 
     def hand_stop(self, t: float | None = None, lag: float = 0.0) -> None:
         def apply(t: float) -> None:
-            self.joints.stop(t, self._force)
+            self.joints.stop(t, self._finger_forces, self._static_key(t))
         self.hand_command(self._t(t), lag, apply)
 
     def hand_command(self, t: float, lag: float, apply: Callable[[float], None]) -> None:
@@ -632,6 +636,9 @@ class World:
             k, i = f.saturated_sensor
             raw[k, i] = tc.saturation
             contact[k, i] = True
+        if self.lettuce is not None and (self.reading_peak is None
+                                         or float(raw.max()) > self.reading_peak.value):
+            self.reading_peak = self._peak(raw, t)
         flex, _ = self._finger_state(t)
         assert self._flex_cache is not None
         stalled = self._flex_cache[2]
@@ -723,4 +730,5 @@ class World:
                      mass=lt.mass, weight=lt.mass * G, damage_limit=lt.damage_limit,
                      com=lp.point_to_base(lt.com_u), state=self.state, bruised=self.bruised,
                      slipped=self.slipped, peak_pressure=self.peak_pressure,
-                     events=list(self.events), lettuce=lt)
+                     events=list(self.events), lettuce=lt, started=self.scene_started,
+                     peak=self.peak, reading_peak=self.reading_peak)

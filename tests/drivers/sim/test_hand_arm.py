@@ -60,8 +60,14 @@ def test_pressure_rises_on_contact_and_keeps_rising_while_closing() -> None:
     first = int(np.argmax(spt > 10))
     assert 0 < first < 100
     assert spt[first + 40] > spt[first] + 15  # keeps rising while the velocity lasts
+    # a finger goes back only where the others push the head onto it past its stall (it is
+    # back-driven, drivers/sim/hand.py): never while its own force is below the stall
     flex = np.array([x.flex for x in s])
-    assert np.all(np.diff(flex, axis=0) >= -1e-6)
+    force = np.array([w.true_pressure(x.stamp)[0].sum(axis=1) for x in s]) * 0.1
+    back = np.diff(flex, axis=0) < -1e-6
+    assert back.any()  # the thumb gives way to fingers 1 + 2 (two stalls against one)
+    assert np.all(force[1:][back] > 40.0 - 0.5)
+    assert force.max() <= 40.0 + 0.5
 
 
 def test_root_end_reads_higher_than_leaf_end_for_the_same_closure() -> None:
