@@ -46,6 +46,37 @@ def fig7_lines(res: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _peak_cell(value: Any, t: Any, phase: Any, finger: Any, sensor: Any) -> str:
+    if value is None or t is None or finger is None or int(finger) < 0:
+        return "—"
+    return (f"{float(value):.0f} at {float(t):.2f} s, {phase or '?'}, "
+            f"finger {int(finger) + 1} sensor {int(sensor) + 1}")
+
+
+def peak_lines(res: dict[str, Any]) -> list[str]:
+    """One row per bruised cycle of Fig. 7: where its highest true pressure and the highest
+    reading the cell saw were (results.json's trial rows: peak_*, reading_*)."""
+    lines = ["| policy | cycle | head | limit | highest true pressure (counts, s from the cycle's "
+             "start, supervisor state, sensor) | head then | closing | highest reading the hand "
+             "reported |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    n = 0
+    for name, t in res["fig7"].items():
+        for r in t.get("trials", []):
+            if not r.get("bruised"):
+                continue
+            n += 1
+            true = _peak_cell(r.get("peak_pressure"), r.get("peak_t"), r.get("peak_phase"),
+                              r.get("peak_finger"), r.get("peak_sensor"))
+            seen = _peak_cell(r.get("reading_peak"), r.get("reading_t"),
+                              r.get("reading_phase"), r.get("reading_finger"),
+                              r.get("reading_sensor"))
+            lines.append(f"| {name} | {r['cycle']} | {r['lettuce']} | "
+                         f"{float(r['damage_limit']):.0f} | {true} | "
+                         f"{r.get('peak_world_state') or '—'} | "
+                         f"{'yes' if r.get('peak_closing') else 'no'} | {seen} |")
+    return lines if n else ["No cycle bruised a head."]
+
+
 def table_i_lines(res: dict[str, Any]) -> list[str]:
     tab = res["table_i"]
     lines = ["| trained on | " + " | ".join(GROUPS) + " | Table I row (pos+orient+spt) | "
@@ -260,6 +291,10 @@ def write_report(res: dict[str, Any], out: Path) -> Path:
         "light a grip (at lift-off or in the carry); missed = never lifted; fault = a device or "
         "state timeout; dropped = let go away from the place point.", "",
         "![Fig. 7](fig7_per_lettuce.png)" if "fig7_per_lettuce.png" in files else "", "",
+        "### Where each bruised cycle peaked", "",
+        "A bruise is a sensor over the head's limit or pressure held over 0.85 of it (dose); "
+        "the true pressure is the world's, before noise and the sensors' 127-count clip.", "",
+        *peak_lines(res), "",
         "## Sweeps", "",
         "### Share of inconsistent demonstrations", "",
         *sweep_lines(res["sweeps"].get("contamination", []), "contamination",
@@ -276,4 +311,4 @@ def write_report(res: dict[str, Any], out: Path) -> Path:
     return path
 
 
-__all__ = ["INSTALL", "write_report"]
+__all__ = ["INSTALL", "peak_lines", "write_report"]

@@ -332,7 +332,8 @@ def sweeps(cfg: StudyConfig, tmp: Path, states: Array, intended: Array, echo: Ec
 def _success(t: dict[str, Any]) -> dict[str, Any]:
     """A sweep row's success fields from a ``tally``."""
     return {"success_rate": t["success_rate"], "successes": t["successes"],
-            "n_trials": t["n"], "bruised": t["bruised"]}
+            "n_trials": t["n"], "bruised": t["bruised"],
+            "peak_pressure_max": t["peak_pressure_max"], "bruised_peaks": t["bruised_peaks"]}
 
 
 def _json(o: Any) -> Any:

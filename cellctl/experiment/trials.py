@@ -83,6 +83,23 @@ class Trial:
     axis_error_deg: float = float("nan")  # closing axis vs across the major axis
     spt: list[float] = field(default_factory=list)  # thresholds the policy gave
     intended_spt: float = float("nan")  # the teacher's threshold for this head
+    # where the cycle's highest TRUE pressure (peak_pressure) was: s from the cycle's start
+    # (the head placed), the supervisor's state then, the head's (on_table, held ...), the
+    # sensor (finger 0/1 = the pair, 2 = the thumb; sensor 0–4 proximal, 5–8 distal), and
+    # whether a finger was closing
+    peak_t: float = float("nan")
+    peak_phase: str = ""
+    peak_world_state: str = ""
+    peak_finger: int = -1
+    peak_sensor: int = -1
+    peak_closing: bool = False
+    # the same for the highest raw reading the hand reported (clipped at 127): what the cell
+    # could see of it
+    reading_peak: float = float("nan")
+    reading_t: float = float("nan")
+    reading_phase: str = ""
+    reading_finger: int = -1
+    reading_sensor: int = -1
 
     @property
     def success(self) -> bool:
@@ -112,6 +129,34 @@ def failure_cause(outcome: str, verdict: str, grasp_u: float, grasp_v: float,
             return "position"
         return "slip" if outcome == "slipped" else "missed"
     return outcome
+
+
+def phase_at(timeline: list[tuple[float, str]], t: float) -> str:
+    """The supervisor's state at ``t``: the target of the last transition at or before it
+    (``timeline`` in time order, its first entry the state when the cycle began)."""
+    state = ""
+    for at, target in timeline:
+        if at > t:
+            break
+        state = target
+    return state
+
+
+def peak_fields(truth: Any, timeline: list[tuple[float, str]]) -> dict[str, Any]:
+    """Trial fields of the scene's true and reported peaks (``Truth.peak``,
+    ``Truth.reading_peak``), times from the scene's start, phases from ``timeline``."""
+    out: dict[str, Any] = {}
+    pk, rd = getattr(truth, "peak", None), getattr(truth, "reading_peak", None)
+    t0 = float(getattr(truth, "started", 0.0))
+    if pk is not None:
+        out.update(peak_t=pk.t - t0, peak_phase=phase_at(timeline, pk.t),
+                   peak_world_state=pk.world_state, peak_finger=pk.finger,
+                   peak_sensor=pk.sensor, peak_closing=pk.closing)
+    if rd is not None:
+        out.update(reading_peak=rd.value, reading_t=rd.t - t0,
+                   reading_phase=phase_at(timeline, rd.t), reading_finger=rd.finger,
+                   reading_sensor=rd.sensor)
+    return out
 
 
 class _Recording:
@@ -174,6 +219,8 @@ async def run_trials(policy: Any, schedule: Schedule, *, rate: float = 5.0, seed
             world.new_scene(first.lettuce, pose=first.pose())
             pol = _Recording(policy if hasattr(policy, "act") else policy(world))
             before: dict[str, Any] = {}
+            # (world time, supervisor state) of this cycle's transitions, for the peaks' phase
+            timeline: list[tuple[float, str]] = []
             with open_session(BusConfig(connect=list(cell.bus.listen))) as session:
                 sup = build(cfg, session, pol, clock=cell.clock)
                 sup.machine.max_consecutive_failures = len(schedule) + 1  # measure, do not stop
@@ -183,8 +230,11 @@ async def run_trials(policy: Any, schedule: Schedule, *, rate: float = 5.0, seed
                     world.new_scene(item.lettuce, pose=item.pose())
                     pol.last = None
                     before["truth"] = world.truth
+                    timeline[:] = [(world.clock.now(), str(sup.state))]
 
                 def record(ev: dict[str, Any]) -> None:
+                    if ev.get("kind") == "transition":
+                        timeline.append((world.clock.now(), str(ev.get("target", ""))))
                     if ev.get("kind") != "cycle":
                         return
                     t = world.truth
@@ -206,7 +256,7 @@ async def run_trials(policy: Any, schedule: Schedule, *, rate: float = 5.0, seed
                         fault=str(ev.get("fault", "") or ""), grasp_u=u, grasp_v=v,
                         axis_error_deg=ang,
                         spt=[] if pol.last is None else [float(x) for x in pol.last.spt],
-                        intended_spt=intended)
+                        intended_spt=intended, **peak_fields(t, timeline))
                     rows.append(trial)
                     if on_trial is not None:
                         on_trial(trial)
@@ -248,7 +298,15 @@ def tally(trials: list[Trial]) -> dict[str, Any]:
             "bruised": sum(t.bruised for t in trials), "causes": causes,
             "per_head": {str(k): {"successes": v[0], "n": v[1]}
                          for k, v in sorted(per_head.items())},
-            "peak_pressure_max": max((t.peak_pressure for t in trials), default=0.0)}
+            "peak_pressure_max": max((t.peak_pressure for t in trials), default=0.0),
+            "bruised_peaks": [{k: v for k, v in asdict(t).items() if k in _PEAK_KEYS}
+                              for t in trials if t.bruised]}
+
+
+# a bruised trial's identity and peaks, kept in a sweep's tally (which keeps no trial rows)
+_PEAK_KEYS = ("cycle", "lettuce", "damage_limit", "peak_pressure", "peak_t", "peak_phase",
+              "peak_world_state", "peak_finger", "peak_sensor", "peak_closing", "reading_peak",
+              "reading_t", "reading_phase", "reading_finger", "reading_sensor")
 
 
 def trials_json(trials: list[Trial]) -> list[dict[str, Any]]:
@@ -256,4 +314,4 @@ def trials_json(trials: list[Trial]) -> list[dict[str, Any]]:
 
 
 __all__ = ["CAUSES", "Schedule", "Scheduled", "Trial", "failure_cause", "grasp_relative",
-           "run_trials", "tally", "trials_json"]
+           "peak_fields", "phase_at", "run_trials", "tally", "trials_json"]

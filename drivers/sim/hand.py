@@ -38,6 +38,9 @@ STALL_STEP = 0.04  # rad: sweep resolution of the stall search (< a sensor's wid
 # passes of the give-way step: one finger opening moves the head's slide and so the others'
 # force; a few passes settle it (each pass only opens fingers, so it cannot oscillate)
 YIELD_PASSES = 4
+# N: a finger stalled at the latest look that still presses within this of its stall is left
+# there (the other fingers moving the head's slide shift it by less between two looks)
+HOLD_TOL = 0.25
 BISECT = 16  # halvings of a STALL_STEP bracket: 0.04 rad / 2¹⁶ < 1e-6 rad
 
 
@@ -156,7 +159,7 @@ class HandJoints:
     generation: int = 0  # bumped on every command (invalidates cached contact states)
     # (key, time, flex of each finger then): where the fingers were at the latest look under
     # an unchanged static geometry, so a later look walks on from there, not from the command
-    _memo: tuple[object, float, Array] | None = None
+    _memo: tuple[object, float, Array, NDArray[np.bool_]] | None = None
 
     def flex_at(self, t: float, force: ForceFn, static_key: object = None
                 ) -> tuple[Array, Array]:
@@ -171,16 +174,25 @@ class HandJoints:
         """
         free = np.array([j.free(t) for j in self.flex])
         q = np.array([j.q0 for j in self.flex])
+        was = np.zeros(N_FINGERS, bool)  # stalled at the latest look under the same key
         key = (static_key, self.generation)
         memo = self._memo
         if static_key is not None and memo is not None and memo[0] == key and memo[1] <= t:
-            q = memo[2].copy()
+            q, was = memo[2].copy(), memo[3].copy()
         q = np.minimum(q, free)
         stalled = np.zeros(N_FINGERS, bool)
         stall = self.stall_force
+        ahead = free > q + 1e-9
+        # a finger that was stalled and still presses at its stall stays (one look at the
+        # forces instead of a new search per look while the motor pushes on)
+        f0 = force(q, t) if bool((ahead & was).any()) else None
         for k in range(N_FINGERS):
-            if free[k] > q[k] + 1e-9:
-                q[k], stalled[k] = self._advance(k, q, float(free[k]), t, force)
+            if not ahead[k]:
+                continue
+            if f0 is not None and was[k] and f0[k] >= stall - HOLD_TOL:
+                stalled[k] = True
+                continue
+            q[k], stalled[k] = self._advance(k, q, float(free[k]), t, force)
         for _ in range(YIELD_PASSES):
             over = np.flatnonzero(force(q, t) > stall)
             if over.size == 0:
@@ -189,7 +201,7 @@ class HandJoints:
                 q[k] = self._give_way(k, q, t, force)
                 stalled[k] = True
         if static_key is not None:
-            self._memo = (key, t, q.copy())
+            self._memo = (key, t, q.copy(), stalled.copy())
         return q, stalled
 
     def _force_of(self, k: int, q: Array, qk: float, t: float, force: ForceFn) -> float:

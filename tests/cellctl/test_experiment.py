@@ -86,6 +86,53 @@ def test_quick_study_writes_a_report_whose_numbers_come_from_the_run(study: tupl
     assert "minus the best no-learning baseline" in md
 
 
+STATES = {"idle", "capture", "predict", "approach", "close_until_threshold", "lift", "place",
+          "verify", "fault", "aborted", "paused", "stopped"}
+
+
+def test_each_trial_records_where_its_peak_was(study: tuple[Path, dict]) -> None:
+    out, _ = study
+    res = json.loads((out / "results.json").read_text())
+    md = (out / "report.md").read_text()
+    assert "### Where each bruised cycle peaked" in md
+    for name, fig in res["fig7"].items():
+        for t in fig["trials"]:
+            # the true peak: inside the cycle, in a supervisor state, on one of the 27 sensors
+            assert 0.0 <= t["peak_t"] < 60.0, (name, t["peak_t"])
+            assert t["peak_phase"] in STATES and t["peak_phase"] != "idle", t["peak_phase"]
+            assert t["peak_world_state"] in {"on_table", "held", "placed", "dropped"}
+            assert 0 <= t["peak_finger"] < 3 and 0 <= t["peak_sensor"] < 9
+            # the reading the cell saw: the hand's raw samples, clipped at 127 counts
+            assert t["reading_peak"] <= 127 and 0.0 <= t["reading_t"] < 60.0
+            assert t["reading_phase"] in STATES
+            if t["peak_pressure"] > 20:  # a real contact: the reading is near the truth
+                assert abs(t["reading_peak"] - min(t["peak_pressure"], 127)) < 12
+            if t["bruised"]:
+                assert f"| {name} | {t['cycle']} | {t['lettuce']} |" in md
+
+
+def test_peak_lines_and_phase_at_explain_a_bruise() -> None:
+    from cellctl.experiment.report import peak_lines
+    from cellctl.experiment.trials import phase_at
+
+    timeline = [(10.0, "capture"), (11.0, "approach"), (13.5, "close_until_threshold"),
+                (15.0, "lift")]
+    assert [phase_at(timeline, x) for x in (9.0, 10.0, 13.49, 13.5, 99.0)] == [
+        "", "capture", "approach", "close_until_threshold", "lift"]
+    row = {"cycle": 28, "lettuce": 6, "bruised": True, "damage_limit": 81.0,
+           "peak_pressure": 680.4, "peak_t": 5.25, "peak_phase": "lift",
+           "peak_world_state": "held", "peak_finger": 2, "peak_sensor": 5,
+           "peak_closing": False, "reading_peak": 127.0, "reading_t": 5.25,
+           "reading_phase": "lift", "reading_finger": 2, "reading_sensor": 5}
+    lines = peak_lines({"fig7": {"learned, no filter": {"trials": [row, {**row, "bruised":
+                                                                         False}]}}})
+    assert len(lines) == 3  # header, rule, the one bruised row
+    assert lines[2] == ("| learned, no filter | 28 | 6 | 81 | 680 at 5.25 s, lift, finger 3 "
+                        "sensor 6 | held | no | 127 at 5.25 s, lift, finger 3 sensor 6 |")
+    assert peak_lines({"fig7": {"x": {"trials": [{**row, "bruised": False}]}}}) == [
+        "No cycle bruised a head."]
+
+
 def test_quick_stays_within_a_few_minutes_of_cycles() -> None:
     """``--quick`` is the CI size: count what it runs through the supervisor (each cycle ~2–4 s
     of wall time on the loaded 2-core machine, each run of the cell ~3 s to start)."""
