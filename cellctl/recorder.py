@@ -109,6 +109,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
                         "(raw counts)",
                         {"cycle": _INT, "outcome": _STR, "fault": _STR, "note": _STR,
                          "duration_s": _NUM, "score": _NUM, "second_line": _STR,
+                         "hold_reliefs": _INT, "hold_peak": _NUM,
                          "phases": {"type": "object", "additionalProperties": _NUM},
                          "close_reason": _STR, "close_finger": _INT,
                          "close_spt": {"type": "array", "items": _NUM},

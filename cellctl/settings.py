@@ -83,6 +83,21 @@ class SupervisorSettings:
     # calibration or a collision the arm did not flag; well below the ~20 mm by which the open
     # fingers clear a head (a grasp that far off closes on the wrong spot)
     position_tolerance: float = 5.0
+    # the grip guard while holding (end of a successful close → the release opens the hand):
+    # a sensor at or over pressure_ceiling for this many consecutive 40 Hz samples is a grip
+    # pressing too hard (2, as the second line: one sample can be noise or the edge's own)
+    hold_debounce: int = 2
+    # rad each relief opens a finger over the ceiling by: 2.5–5.6 mm at its sensors (17–112
+    # mm from the knuckle), ~8–15 counts on a head's root at ~3 counts/mm; small enough that
+    # the head stays held, large enough that one or two steps bring a squeeze back under
+    hold_relief_step: float = 0.05
+    # rad a finger may be opened by in all while holding; still over the ceiling after it, the
+    # cell faults (a squeeze that does not yield to opening is a stuck sensor or something
+    # pressing from outside: a person looks). 4 steps: past ~0.2 rad the head slips out
+    hold_relief_max: float = 0.2
+    # tactile samples (40 Hz: 150 ms) a relief is given to take effect before the next step:
+    # the ReFlex hand node applies a command 40–130 ms after it is sent
+    hold_relief_settle: int = 6
 
     def __post_init__(self) -> None:
         for name in ("capture_timeout", "predict_timeout", "approach_timeout", "close_timeout",
@@ -90,8 +105,23 @@ class SupervisorSettings:
                      "watch_grace", "tactile_stale", "min_threshold", "close_speed",
                      "close_final_speed",
                      "close_give_up", "move_speed", "approach_speed", "carry_speed",
-                     "ready_timeout", "stop_deadline", "position_tolerance"):
+                     "ready_timeout", "stop_deadline", "position_tolerance",
+                     "hold_relief_step", "hold_relief_max"):
             _positive(name, getattr(self, name))
+        for name, lo in (("hold_debounce", 1), ("hold_relief_settle", 0)):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+                raise ConfigError(f"{name} must be an integer >= {lo} (tactile samples), got "
+                                  f"{v!r}", field=name)
+        if self.hold_relief_step > self.hold_relief_max:
+            raise ConfigError(f"hold_relief_step {self.hold_relief_step} rad is larger than "
+                              f"hold_relief_max {self.hold_relief_max} rad: no relief could be "
+                              "sent; make the step smaller or the total larger",
+                              field="hold_relief_step")
+        if self.hold_relief_max > 1.0:
+            raise ConfigError(f"hold_relief_max {self.hold_relief_max} rad would open the "
+                              "fingers far enough to drop the head (over 1 rad); keep it at "
+                              "most 1.0", field="hold_relief_max")
         _positive("pressure_ceiling", self.pressure_ceiling)
         if self.pressure_ceiling > TACTILE_SATURATION:
             raise ConfigError(f"pressure_ceiling {self.pressure_ceiling} is above the sensor "

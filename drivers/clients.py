@@ -7,7 +7,7 @@ arm     pub  cell/<id>/arm/state          ArmState        (PRIO_STATE, ~50 Hz an
 hand    pub  cell/<id>/hand/tactile       TactileSample   (PRIO_FAST, every sample, 40 Hz)
         pub  cell/<id>/hand/close_result  CloseResult     (PRIO_FAST, when a close ends)
         qry  cell/<id>/hand/cmd/close     CloseCommand -> CloseResult (edge-enforced close)
-        qry  cell/<id>/hand/cmd/hand      HandCommand  -> Ack       (open / preshape / stop)
+        qry  cell/<id>/hand/cmd/hand      HandCommand  -> Ack       (open / preshape / stop / ease)
 camera  qry  cell/<id>/camera/cmd/capture CaptureRequest -> DepthFrame (queried at PRIO_BULK)
         pub  cell/<id>/camera/depth       DepthFrame      (PRIO_BULK, optional streaming)
 all     liveliness token cell/<id>/<device>/alive
@@ -19,6 +19,8 @@ tactile stream on the same link (docs/architecture.md, pitfalls).
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import zenoh
 
@@ -95,6 +97,10 @@ class HandClient(_Client):
 
     async def stop(self) -> None:
         await self.command(HandCommand("stop"))
+
+    async def ease(self, by: Sequence[float]) -> None:
+        """Open each finger by ``by[k]`` rad from where it is (the grip guard while holding)."""
+        await self.command(HandCommand("ease", ease=[float(v) for v in by]))
 
     def tactile(self, maxsize: int = 512) -> Inbox:
         return Inbox(self.session, self.keys.topic("hand", "tactile"), maxsize=maxsize)

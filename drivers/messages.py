@@ -167,22 +167,37 @@ class CloseResult(Message):
 
 @dataclass
 class HandCommand(Message):
-    """Open, set preshape, or stop."""
+    """Open, set preshape, stop, or ease the grip."""
 
-    verb: str  # "open" | "preshape" | "stop"
+    verb: str  # "open" | "preshape" | "stop" | "ease"
     preshape: float = 0.0  # rad, for "preshape"
     speed: float = 1.5  # rad/s
     # rad, for "preshape": also pre-curl every finger to this flex (the finger configuration
     # f, set before the approach so the fingers come down around the head); None keeps them
     flex: float | None = None
+    # rad, for "ease" (the supervisor's grip guard while holding): open each finger by this
+    # much from where it is, preshape kept. Opening only (>= 0), so it can never squeeze;
+    # per finger, because "preshape" with a flex moves all three to one angle and would close
+    # the fingers that rest lower further onto the head
+    ease: list[float] | None = None
+
+    VERBS = ("open", "preshape", "stop", "ease")
 
     def validate(self) -> None:
-        if self.verb not in ("open", "preshape", "stop"):
-            raise ValueError("verb must be open, preshape or stop")
+        if self.verb not in self.VERBS:
+            raise ValueError("verb must be open, preshape, stop or ease")
         _finite("preshape", self.preshape, lo=0.0, hi=JOINT_LIMIT)
         _finite("speed", self.speed, lo=1e-3, hi=10.0)
         if self.flex is not None:
             _finite("flex", self.flex, lo=0.0, hi=JOINT_LIMIT)
+        if (self.ease is None) != (self.verb != "ease"):
+            raise ValueError("ease (3 rad, one per finger) goes with the verb ease, and only "
+                             "with it")
+        if self.ease is not None:
+            if not isinstance(self.ease, list) or len(self.ease) != N_FINGERS:
+                raise ValueError(f"ease must be a list of {N_FINGERS} numbers (rad per finger)")
+            for v in self.ease:
+                _finite("ease", v, lo=0.0, hi=1.0)
 
 
 # ---------------------------------------------------------------- camera

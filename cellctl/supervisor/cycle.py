@@ -58,6 +58,8 @@ class Cycle:
     fault: str = ""
     note: str = ""
     second_line: str = ""  # why the supervisor's tactile watch stopped the hand, if it did
+    hold_reliefs: int = 0  # times the grip guard eased the fingers while holding
+    hold_peak: float = 0.0  # raw counts: the highest sensor the grip guard saw while holding
     finished: bool = False
     frame: Any = None  # the capture's DepthFrame
 
@@ -67,6 +69,7 @@ class Cycle:
             "note": self.note, "duration_s": round(now - self.started, 6),
             "phases": {k: round(v, 6) for k, v in self.phases.items()},
             "score": self.score, "second_line": self.second_line,
+            "hold_reliefs": self.hold_reliefs, "hold_peak": self.hold_peak,
         }
         if self.close is not None:
             out["close_reason"] = self.close.reason

@@ -153,6 +153,7 @@ async def close_until_threshold(sup: Supervisor) -> str:
     if res.reason == "ceiling":
         sup.emit("warning", "close_hit_ceiling", spt=[round(float(v), 1) for v in res.spt])
     if res.reason in ("threshold", "ceiling"):
+        sup.arm_hold()  # the grip guard watches the hold until the release opens the hand
         return "closed"
     # timeout (nothing felt) or stopped from outside: let go, back off, count a miss
     sup.cycle.note = f"close ended: {res.reason}"

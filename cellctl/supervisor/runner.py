@@ -53,7 +53,7 @@ from cellctl.skills.motion import Mover
 from cellctl.skills.scene import FeaturesLike, Scene
 from cellctl.supervisor.cycle import Cycle, PhaseTimeout, PolicyLike
 from cellctl.supervisor.phases import PHASES
-from cellctl.supervisor.tactile import TactileMonitor
+from cellctl.supervisor.tactile import HoldEvent, HoldGuard, TactileMonitor
 from drivers.messages import ArmState, DepthFrame
 from policies.camera import CameraModel
 
@@ -108,7 +108,9 @@ class Supervisor:
         self.tactile = TactileMonitor(self.hand, self.clock,
                                       self.settings.supervisor.tactile_stale,
                                       on_trip=self._second_line_stop,
-                                      record=self._record_tactile)
+                                      record=self._record_tactile, on_hold=self._on_hold)
+        self._relief: asyncio.Task[None] | None = None  # the grip guard's ease in flight
+        self.hold_reliefs = 0
         self.cycle_count = 0
         self.successes = 0
         self.failures = 0
@@ -289,6 +291,7 @@ class Supervisor:
             "stop_requested": self.machine.stop_is_requested,
             "cycles_left": self.machine.cycles_left,
             "second_line_stops": self.second_line_stops,
+            "hold_reliefs": self.hold_reliefs,
             "recording": str(self.recorder.path) if self.recorder and self.recorder.path
             else "",
         }
@@ -430,7 +433,10 @@ class Supervisor:
         the arm moves on: until then they are still around the head (on the table after a
         fault or an abort, falling at the place point), and an arm leaving while they open
         drags it through them (the fault harness measured saturated sensors, 127 counts, on
-        the way home after an abort, and 121 backing up from the place point)."""
+        the way home after an abort, and 121 backing up from the place point). The grip
+        guard ends here: an ease still in flight is let finish first, so it cannot land after
+        the open and curl the fingers back in."""
+        await self.disarm_hold(wait=True)
         await self.call("hand", self.hand.open())
         flex = self.tactile.flex()
         if flex is None or flex <= OPEN_FLEX:
@@ -445,6 +451,73 @@ class Supervisor:
                 f"at {now if now is not None else float('nan'):.2f} rad): the arm stays where "
                 "it is rather than drag what the fingers hold; check the hand, clear the cell "
                 "and start again", device="hand") from err
+
+    def arm_hold(self) -> None:
+        """The grip guard from now (a close ended on its threshold or the ceiling) until the
+        release opens the hand, or an abort, a fault or a stop halts it."""
+        s = self.settings.supervisor
+        self.tactile.hold = HoldGuard(s.pressure_ceiling, s.hold_relief_step, s.hold_relief_max,
+                                      s.hold_debounce, s.hold_relief_settle)
+
+    async def disarm_hold(self, wait: bool = False) -> None:
+        """The grip guard off; with ``wait`` an ease in flight is let finish (bounded by the
+        hand's deadline, its errors handled by its own task), else it is cancelled."""
+        g, self.tactile.hold = self.tactile.hold, None
+        if self.cycle is not None and g is not None:
+            self.cycle.hold_peak = max(self.cycle.hold_peak, g.peak)
+        relief, self._relief = self._relief, None
+        if relief is None or relief.done():
+            return
+        if not wait:
+            relief.cancel()
+            return
+        # asyncio.wait neither raises the ease's error (its task handles it) nor cancels it
+        with contextlib.suppress(DeviceTimeout):
+            await self._bounded(asyncio.wait({relief}), self.deadlines["hand"], "an ease",
+                                device="hand")
+
+    def _on_hold(self, ev: HoldEvent) -> None:
+        """The grip guard's events (the tactile task: schedule, never wait)."""
+        g = self.tactile.hold
+        where = {"finger": ev.finger + 1, "sensor": ev.sensor + 1, "value": round(ev.value, 1)}
+        if ev.kind == "over":
+            self.emit("warning", "grip_over_ceiling", **where,
+                      ceiling=self.settings.supervisor.pressure_ceiling)
+        elif ev.kind == "under":
+            self.emit("info", "grip_relieved", **where, reliefs=g.steps if g else 0,
+                      eased=[round(v, 3) for v in g.relieved] if g else [])
+        elif ev.kind == "relieve" and g is not None and ev.ease is not None:
+            self.hold_reliefs += 1
+            if self.cycle is not None:
+                self.cycle.hold_reliefs += 1
+            self._relief = asyncio.create_task(self._ease(g, ev.ease))
+        elif ev.kind == "fault":
+            state = self.state
+            self.tactile.hold = None
+            if self.cycle is not None and g is not None:
+                self.cycle.hold_peak = max(self.cycle.hold_peak, g.peak)
+            self._tasks.append(asyncio.create_task(self._fault(GraspError(
+                f"the grip pressed past the pressure ceiling while holding ({ev.reason}, in "
+                f"{state}); the arm and hand are stopped with the head held. Take the head out "
+                "of the fingers, check that sensor (one that reads high with nothing in the "
+                "hand is stuck: restart the hand to re-zero it, or replace the finger), then "
+                "start", device="hand", finger=ev.finger + 1, sensor=ev.sensor + 1,
+                value=round(ev.value, 1), held_state=state))))
+
+    async def _ease(self, guard: HoldGuard, by: list[float]) -> None:
+        try:
+            await self.call("hand", self.hand.ease(by))
+        except CellError as err:
+            if self.tactile.hold is not guard:
+                return  # disarmed meanwhile (released, aborted): nothing left to ease
+            self.tactile.hold = None
+            self.emit("error", "grip_ease_failed", error=err.message)
+            self._tasks.append(asyncio.create_task(self._fault(GraspError(
+                f"the grip pressed past the pressure ceiling while holding and the hand did "
+                f"not ease it ({err.message}); the arm and hand are stopped. Check the hand, "
+                "take the head out of the fingers, then start", device="hand"))))
+            return
+        guard.landed()
 
     async def go_home(self) -> None:
         await self.mover.home(self.settings.layout, self.settings.supervisor.move_speed)
@@ -578,6 +651,7 @@ class Supervisor:
     async def _halt_motion(self) -> None:
         """arm stop + hand stop at once, each with a short deadline; failures are logged."""
         d = self.settings.supervisor.stop_deadline
+        await self.disarm_hold()
 
         async def one(device: str, aw: Awaitable[None]) -> None:
             try:

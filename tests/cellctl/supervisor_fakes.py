@@ -163,6 +163,7 @@ class FakeHand:
         self.opens = 0
         self.closes: list[Any] = []
         self.preshapes: list[tuple[float, float | None]] = []
+        self.eases: list[list[float]] = []
         self.close_reason = "threshold"
         self.edge_ignores = False
         self.stopped = asyncio.Event()
@@ -214,6 +215,10 @@ class FakeHand:
     async def stop(self) -> None:
         self.stops += 1
         self.stopped.set()
+
+    async def ease(self, by: Any) -> None:
+        await self.gate.check("ease")
+        self.eases.append([float(v) for v in by])
 
 
 class FakeCamera:
