@@ -87,14 +87,15 @@ class SupervisorSettings:
     # a sensor at or over pressure_ceiling for this many consecutive 40 Hz samples is a grip
     # pressing too hard (2, as the second line: one sample can be noise or the edge's own)
     hold_debounce: int = 2
-    # rad each relief opens a finger over the ceiling by: 2.5–5.6 mm at its sensors (17–112
-    # mm from the knuckle), ~8–15 counts on a head's root at ~3 counts/mm; small enough that
-    # the head stays held, large enough that one or two steps bring a squeeze back under
-    hold_relief_step: float = 0.05
-    # rad a finger may be opened by in all while holding; still over the ceiling after it, the
-    # cell faults (a squeeze that does not yield to opening is a stuck sensor or something
-    # pressing from outside: a person looks). 4 steps: past ~0.2 rad the head slips out
-    hold_relief_max: float = 0.2
+    # rad each relief opens a finger over the ceiling by: 0.5–3.4 mm at its sensors (17–112 mm
+    # from the knuckle), up to ~10 counts on a head's root at ~3 counts/mm, so 1–3 steps bring a
+    # squeeze back from saturation (127); small enough that the head stays held (the sim world
+    # counts a finger opened by more than 0.05 rad in one command as letting go)
+    hold_relief_step: float = 0.03
+    # rad a finger may be opened by in all while holding (5 steps); still over the ceiling
+    # after it, the cell faults: a squeeze that does not yield to opening is a stuck sensor or
+    # something pressing from outside, and opening further would drop the head
+    hold_relief_max: float = 0.15
     # tactile samples (40 Hz: 150 ms) a relief is given to take effect before the next step:
     # the ReFlex hand node applies a command 40–130 ms after it is sent
     hold_relief_settle: int = 6

@@ -93,6 +93,7 @@ class HoldGuard:
     debounce: int = 2  # consecutive samples at or over the ceiling before acting
     settle: int = 6  # samples a landed relief is given before the next one
     over: int = 0  # consecutive samples at or over the ceiling
+    under: int = 0  # consecutive samples under it since "over" was reported
     relieved: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])  # rad per finger
     pending: bool = False  # a relief sent, not yet acknowledged
     quiet: int = 0  # samples still to wait after a relief landed
@@ -113,9 +114,14 @@ class HoldGuard:
         if value < self.ceiling:
             self.over = 0
             if self.above:
-                self.above = False
-                return [HoldEvent("under", k, j, value)]
+                # back under for as many samples as it took to go over: a sensor hovering at
+                # the ceiling (±1 count of noise) is reported once, not once per sample
+                self.under += 1
+                if self.under >= self.debounce:
+                    self.above, self.under = False, 0
+                    return [HoldEvent("under", k, j, value)]
             return []
+        self.under = 0
         self.over += 1
         if self.over < self.debounce:
             return []  # one sample over may be noise

@@ -15,14 +15,15 @@ from typing import Any
 import numpy as np
 import pytest
 
+from cellctl.core import aio
 from cellctl.core.clock import FakeClock
 from cellctl.core.errors import ConfigError
-from cellctl.settings import Settings, SupervisorSettings
+from cellctl.settings import SupervisorSettings
 from cellctl.supervisor import HoldGuard, Supervisor
 from cellctl.supervisor.tactile import TactileMonitor
 from tests.cellctl.supervisor_fakes import FakeInbox, Rig, Tactile
 
-CEILING, STEP, LIMIT, SETTLE = 100.0, 0.05, 0.2, 6
+CEILING, STEP, LIMIT, SETTLE = 100.0, 0.05, 0.2, 6  # the table's own, not the defaults
 
 
 def sample(peak: float, finger: int = 0, others: float = 10.0) -> Tactile:
@@ -54,11 +55,15 @@ STREAMS = [
     # each relief is given SETTLE samples to land before the next; 4 × 0.05 rad, then the fault
     pytest.param([120.0] * 40, [(1, "over"), (1, "relieve"), (7, "relieve"), (13, "relieve"),
                                 (19, "relieve"), (25, "fault")], id="stays-over-steps-then-fault"),
+    # back under is reported once, after as many samples under as it took to go over
     pytest.param([120.0, 120.0] + [80.0] * 8 + [120.0, 80.0],
-                 [(1, "over"), (1, "relieve"), (2, "under")], id="returns-under-logged-once"),
+                 [(1, "over"), (1, "relieve"), (3, "under")], id="returns-under-logged-once"),
+    # a sensor hovering at the ceiling: over, then one sample under and over again is not news
+    pytest.param([120.0, 120.0, 99.0, 100.0, 99.0, 100.0, 99.0, 98.0, 97.0],
+                 [(1, "over"), (1, "relieve"), (7, "under")], id="hovering-reported-once"),
     # over again after coming back under: logged again; the next step waits out the settle
-    pytest.param([120.0, 120.0, 80.0, 120.0, 120.0, 120.0, 120.0, 120.0],
-                 [(1, "over"), (1, "relieve"), (2, "under"), (4, "over"), (7, "relieve")],
+    pytest.param([120.0, 120.0, 80.0, 80.0, 120.0, 120.0, 120.0, 120.0],
+                 [(1, "over"), (1, "relieve"), (3, "under"), (5, "over"), (7, "relieve")],
                  id="over-again-after-under"),
 ]
 
@@ -167,6 +172,7 @@ async def test_the_monitor_hands_events_only_while_the_guard_is_armed() -> None:
 
 # ------------------------------------------------------------------ in the supervisor
 
+DEFAULT = SupervisorSettings()  # the supervisor tests run the shipped step and total
 LIFT_MOVE = 3  # the cycle's moves: home, pre-grasp, down to p, lift (then carry, release…)
 
 
@@ -174,7 +180,7 @@ async def _held(rig: Rig, sup: Supervisor) -> None:
     """Start one cycle and wait until it holds the head in lift (the lift move hangs)."""
     rig.gate.hang["move"] = LIFT_MOVE
     await sup.start(cycles=1)
-    await asyncio.wait_for(rig.gate.entered.wait(), 5)
+    await aio.wait_for(rig.gate.entered.wait(), 5)
     assert sup.state == "lift" and sup.tactile.hold is not None
 
 
@@ -208,7 +214,7 @@ async def test_a_squeeze_while_held_is_eased_and_logged_once_each_way(cell: Any)
     for level in (120.0, 120.0, 120.0, 80.0, 80.0, 60.0):
         rig.hand.publish(level, closing=False)
     await _drain()
-    assert rig.hand.eases == [[STEP, STEP, STEP]]  # p[:, :3] = level on every finger
+    assert rig.hand.eases == [[DEFAULT.hold_relief_step] * 3]  # the fake presses every finger
     kinds = [e for e, _ in seen if e.startswith("grip_")]
     assert kinds == ["grip_over_ceiling", "grip_relieved"]
     over = dict(seen)["grip_over_ceiling"]
@@ -223,12 +229,13 @@ async def test_a_squeeze_while_held_is_eased_and_logged_once_each_way(cell: Any)
 async def test_a_squeeze_that_does_not_yield_faults_with_the_arm_stopped(cell: Any) -> None:
     rig, sup = cell
     await _held(rig, sup)
-    for _ in range(40):
+    for _ in range(60):
         rig.hand.publish(127.0, closing=False)
         await _drain()
     assert await sup.wait_resting(5) == "fault"
-    assert len(rig.hand.eases) == 4 and np.sum(rig.hand.eases, axis=0) == pytest.approx(
-        [LIMIT] * 3)
+    steps = round(DEFAULT.hold_relief_max / DEFAULT.hold_relief_step)
+    assert len(rig.hand.eases) == steps and np.sum(rig.hand.eases, axis=0) == pytest.approx(
+        [DEFAULT.hold_relief_max] * 3)
     f = sup.last_fault
     assert f is not None and f["error"] == "GraspError" and f["state"] == "lift"
     assert (f["finger"], f["value"], f["held_state"]) == (1, 127.0, "lift")
@@ -265,7 +272,7 @@ async def test_an_abort_during_a_relief_disarms_and_cancels_it(cell: Any) -> Non
     rig.gate.hang["ease"], rig.gate.entered = 0, asyncio.Event()
     rig.hand.publish(120.0, closing=False)
     rig.hand.publish(120.0, closing=False)
-    await asyncio.wait_for(rig.gate.entered.wait(), 5)  # the ease is in flight
+    await aio.wait_for(rig.gate.entered.wait(), 5)  # the ease is in flight
     relief = sup._relief
     assert relief is not None and not relief.done()
     assert await sup.abort(sender="test") == "aborted"

@@ -153,6 +153,10 @@ BAD_PAYLOADS = [
     ("hand", "hand", _invalid(HandCommand("jump")), "verb"),
     ("hand", "hand", _invalid(HandCommand("preshape", preshape=float("nan"))), "preshape"),
     ("hand", "hand", None, "needs a HandCommand"),
+    ("hand", "hand", _invalid(HandCommand("ease")), "goes with the verb ease"),
+    ("hand", "hand", _invalid(HandCommand("open", ease=[0.1, 0.0, 0.0])), "only with it"),
+    ("hand", "hand", _invalid(HandCommand("ease", ease=[-0.1, 0.0, 0.0])), "ease must be >="),
+    ("hand", "hand", _invalid(HandCommand("ease", ease=[0.1, 0.0])), "list of 3"),
     ("camera", "capture", b"CZ\x01\x02\x00\x00\x00{}", "header"),
     ("camera", "capture", Ack().encode(), "expected a CaptureRequest"),
 ]
@@ -225,6 +229,40 @@ async def test_hand_close_over_the_bus_publishes_tactile_and_the_result() -> Non
     assert cmds[-3] == cmds[-2] == ("stop",)
     assert cmds[-1][:2] == ("position", (0.0, 0.0, 0.0))
     assert isinstance(nodes[0], HandNode) and nodes[0].published >= len(samples)
+
+
+async def test_hand_eases_each_finger_from_where_it_is_and_only_while_holding() -> None:
+    """The grip guard's verb: per finger, opening only, preshape kept; refused while the edge
+    closes and once the hand was told to open (a stale flex would curl the fingers back)."""
+    clock = WallClock()
+    hand = PhysHand(clock=clock, contact_at=(0.3, 0.6, 0.9))
+    async with running(lambda s: [HandNode(s, Keys("t"), hand, clock)],
+                       expect=["hand"]) as (client, nodes):
+        c = HandClient(client, Keys("t"))
+        node = nodes[0]
+        assert isinstance(node, HandNode)
+        slow = CloseCommand(np.array([15.0, 15.0, 15.0]), ceiling=60.0, speed=0.05,
+                            timeout=2.0, preshape=0.2)
+        closing = asyncio.create_task(c.close_until(slow))
+        await asyncio.sleep(0.2)
+        with pytest.raises(CommandRefused, match="while the hand is closing"):
+            await c.ease([0.1, 0.1, 0.1])
+        await c.stop()
+        await closing
+        await asyncio.sleep(0.1)  # at rest: the flex the node eases from stays put
+        assert node.bridge.latest is not None
+        flex = [float(f) for f in node.bridge.latest.flex]
+        pre = float(node.bridge.latest.preshape)
+        await c.ease([0.1, 0.0, 5e-3])
+        last = [e for e in hand.events if e[0] != "read"][-1]
+        assert last[0] == "position" and last[2] == pytest.approx(pre)
+        assert last[1] == pytest.approx((max(0.0, flex[0] - 0.1), flex[1],
+                                         max(0.0, flex[2] - 5e-3)), abs=1e-6)
+        await c.open()
+        with pytest.raises(CommandRefused, match="told to open"):
+            await c.ease([0.1, 0.1, 0.1])
+        await c.preshape(0.3, flex=0.4)  # holding again (a new pre-curl): allowed again
+        await c.ease([0.0, 0.0, 0.0])
 
 
 async def test_hand_refuses_a_second_close_with_a_typed_error() -> None:
