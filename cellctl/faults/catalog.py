@@ -349,13 +349,16 @@ async def hand_sensor_stuck(c: Case) -> None:
 
 
 @scenario("hand-sensor-saturated", "hand", "a sensor of finger 2 saturated (127)",
-          "saturation counts as the ceiling: the close stops at once; the cycle ends",
-          completes=True)
+          "saturation counts as the ceiling: the close stops at once; held, the grip guard "
+          "eases the fingers step by step, the sensor stays over: fault (GraspError), the "
+          "hand holds")
 async def hand_sensor_saturated(c: Case) -> None:
     await watch_true_pressure(c)
     c.ignore.add((1, 4))
     await c.fault(saturated_sensor=[1, 4])
-    await run_cycle(c)
+    t = time.monotonic()
+    await run_cycle(c, "fault", error="GraspError")
+    halt_at_fault(c, t)
     await true_ceiling(c)
 
 
