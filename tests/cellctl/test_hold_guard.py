@@ -21,7 +21,8 @@ from cellctl.core.errors import ConfigError
 from cellctl.settings import SupervisorSettings
 from cellctl.supervisor import HoldGuard, Supervisor
 from cellctl.supervisor.tactile import TactileMonitor
-from tests.cellctl.supervisor_fakes import FakeInbox, Rig, Tactile
+from tests.cellctl.supervisor_fakes import Rig, Tactile
+from tests.cellctl.test_tactile_watch import Hand
 
 CEILING, STEP, LIMIT, SETTLE = 100.0, 0.05, 0.2, 6  # the table's own, not the defaults
 
@@ -132,25 +133,13 @@ def test_the_settings_are_validated_naming_the_field(field: str, value: Any, say
 # ------------------------------------------------------------------ the monitor
 
 
-class _Hand:
-    def __init__(self) -> None:
-        self.inbox = FakeInbox()
-
-    def tactile(self) -> FakeInbox:
-        return self.inbox
-
-    @staticmethod
-    def decode(raw: Any) -> Any:
-        return raw
-
-
 async def _drain() -> None:
     for _ in range(10):
         await asyncio.sleep(0)
 
 
 async def test_the_monitor_hands_events_only_while_the_guard_is_armed() -> None:
-    hand, events = _Hand(), []
+    hand, events = Hand(), []
 
     async def on_trip(reason: str) -> None:
         raise AssertionError("the second line is not armed")
