@@ -497,9 +497,9 @@ class Supervisor:
             if self.cycle is not None and g is not None:
                 self.cycle.hold_peak = max(self.cycle.hold_peak, g.peak)
             self._tasks.append(asyncio.create_task(self._fault(GraspError(
-                f"the grip pressed past the pressure ceiling while holding ({ev.reason}, in "
-                f"{state}); the arm and hand are stopped with the head held. Take the head out "
-                "of the fingers, check that sensor (one that reads high with nothing in the "
+                f"the grip pressed past the pressure ceiling ({ev.reason}, in {state}); the "
+                "arm and hand are stopped with the head held. Take the head out of the "
+                "fingers, check that sensor (one that reads high with nothing in the "
                 "hand is stuck: restart the hand to re-zero it, or replace the finger), then "
                 "start", device="hand", finger=ev.finger + 1, sensor=ev.sensor + 1,
                 value=round(ev.value, 1), held_state=state))))
