@@ -168,22 +168,44 @@ async def test_a_sleeper_on_a_held_clock_is_cancelled_as_the_hold_moves(release:
     assert done and task.cancelled(), "the sleeper swallowed its cancellation"
 
 
-async def test_the_sim_hand_holds_the_world_to_the_bridge_pace() -> None:
+class FirstLookPreempted(LeashedClock):
+    """The host preempts the first reader between its look at the clock and its first hold
+    (3 ms wall, 150 ms of sim time at rate 50: the one window where nothing holds the clock)."""
+
+    preempted = False
+
+    def hold(self, limit: float) -> None:
+        if not self.preempted and limit > 0:  # a reader's hold (the test's own start is at 0)
+            self.preempted = True
+            time.sleep(0.003)
+        super().hold(limit)
+
+
+@pytest.mark.parametrize("clock_type", [LeashedClock, FirstLookPreempted])
+async def test_the_sim_hand_holds_the_world_to_the_bridge_pace(clock_type: type) -> None:
     """A bridge stuck for 50 ms of wall time (2.5 s of sim time at rate 50) comes back to the
-    next sample at most SLACK periods late: the world waited instead of closing the fingers."""
-    clock = LeashedClock(rate=50.0)
+    next sample at most SLACK periods late: the world waited instead of closing the fingers.
+    The clock starts held at 0: building the context takes ~0.2 s of wall time (10 s of sim
+    time at rate 50) with nothing holding the clock, and a host that preempted the first
+    reader for > 1.75 ms between its look and its hold (seen once under load; forced by
+    FirstLookPreempted) carried the clock past the first sample's hold + 2 periods. Start-up
+    is not what this test is about; the hold after each read is."""
+    clock = clock_type(rate=50.0)
+    clock.hold(0.0)
     c = make_sim_context(3, clock=clock)
     hand = REGISTRY.create("hand", "sim", {}, c)
     first = await hand.read()
     await hand.set_velocity((0.5, 0.5, 0.5))
     s = await hand.read()
+    slipped = clock.slipped
     time.sleep(0.05)  # the loop is blocked: no read, no decision
     slack = SimHand.SLACK * hand.period
     assert clock.now() - s.stamp <= hand.period + slack + 1e-9
     nxt = await hand.read()
     assert nxt.seq == s.seq + 1 and clock.now() - nxt.stamp <= slack + 1e-9
     assert nxt.stamp - first.stamp == pytest.approx(2 * hand.period)
-    assert clock.slipped > 2.0
+    # the blocked 50 ms, not the held start-up: 2.5 s of sim time less at most slack + period
+    assert clock.slipped - slipped > 2.0
 
 
 async def test_a_cancelled_reader_lets_the_clock_go() -> None:
