@@ -163,12 +163,15 @@ def production_files(secrets: Secrets, *, model: Path | None, data_dir: Path,
 async def driver_nodes(files: ProductionFiles, *, rate: float = 5.0
                        ) -> AsyncIterator[Any]:
     """The three `cellctl driver` nodes (drivers.cli.run_driver), each on its own session and
-    identity, sharing one sim world; yields the world."""
-    from cellctl.core.clock import ScaledClock
+    identity, sharing one sim world; yields the world and its clock. The clock is the sim's
+    leashed one, as in `cellctl run` and the fault harness's production rig: on a plain scaled
+    clock a loaded host's hiccups, times the rate, reached the supervisor's device deadlines
+    (3 of 4 runs beside 3 busy loops: camera call > 3.0 s, no tactile sample for 0.55 s)."""
     from drivers.cli import run_driver
+    from drivers.sim.clock import LeashedClock
     from drivers.simcell import build_world
 
-    clock = ScaledClock(rate)
+    clock = LeashedClock(rate)  # the world waits for the hand bridge and for renders
     world = build_world(files.cell, clock)
     world.new_scene()
     stop = asyncio.Event()
