@@ -9,13 +9,20 @@ characterization of the Kinect V2 time-of-flight camera", Robotics and Autonomou
 (2016): the random uncertainty grows with depth and with the radial coordinate, 1.5 mm to tens
 of mm by scene; Sarbolandi, Lefloch & Kolb, "Kinect range sensing: structured-light versus
 time-of-flight Kinect", CVIU 139 (2015), arXiv 1505.05459: flying pixels, multipath, error vs
-incidence angle. The growth with the incidence angle θ (between the line of sight and the
-surface normal) follows the axial noise model of Fankhauser, Bloesch, Rodriguez, Kaestner,
-Hutter & Siegwart, "Kinect v2 for Mobile Robot Navigation: Evaluation and Modeling", ICAR 2015:
-σ_z(z, θ) = σ_range(z) + 0.1 mm · z^1.5 · θ² / (π/2 − θ)²  (z in m), the angle term being that
-paper's (eq. for the axial noise; coefficient 0.1 mm as quoted from it, re-check against the
-PDF: the abstract, which the search tool holds, names distance and surface angle but not the
-numbers). θ is found per pixel from the ideal depth image's own normals (the back-projected
+incidence angle. The axial noise is the model of Fankhauser, Bloesch, Rodriguez, Kaestner,
+Hutter & Siegwart, "Kinect v2 for Mobile Robot Navigation: Evaluation and Modeling", ICAR 2015
+(doi 10.1109/ICAR.2015.7251485), in distance z (m) and the incidence angle θ between the line
+of sight and the surface normal:
+σ_z(z, θ) = 1.5 − 0.5 z + 0.3 z² + 0.1 z^1.5 · θ² / (π/2 − θ)²  mm  (indoors; 1.3 mm at 1 m).
+Read, as code, in two implementations that cite that paper (its own text is not in reach of
+the search tool, which holds the abstract only): intelligent-control-lab/Kinect_Smoothing,
+kinect_smoothing/depth_image_smoothing.py (``_axial_noise_pf``), and a human-scan renderer's
+``add_depth_noise`` headed with the paper's title (the search index does not name its
+repository): the same four coefficients in both; not checked against the PDF itself.
+Until 2026-12-15 the range term here was 1.5 mm · z² (from Corti et al.); the paper's is
+flatter (1.31 vs 1.82 mm at the cell's 1.1 m). ``sigma_at_1m``
+scales the paper's range term (1.3 = as published), so a test can ask for k× the noise.
+θ is found per pixel from the ideal depth image's own normals (the back-projected
 neighbours' cross product), so any caller — the sim camera, the feature tests' scenes — gets it.
 """
 
@@ -29,15 +36,19 @@ from numpy.typing import NDArray
 
 from policies.camera import KINECT_V2_DEPTH
 
+#: Fankhauser et al. 2015's axial range term, mm: c0 + c1 z + c2 z² with z in m (module doc)
+RANGE_TERM_MM = (1.5, -0.5, 0.3)
+
 
 @dataclass
 class DepthNoise:
-    # σ of depth noise at 1 m, mm (Kinect v2: ~1–3 mm near 1 m, Corti et al. 2016 above);
-    # grows with the square of range
-    sigma_at_1m: float = 1.5
+    # σ of a surface square to the camera at 1 m, mm: the range term is Fankhauser et al.'s
+    # 1.5 − 0.5 z + 0.3 z² (z in m; 1.3 mm at 1 m, module doc) scaled to this (1.3 = as
+    # published; the bed before 2026-12-15 17:00 had 1.5 mm · z²)
+    sigma_at_1m: float = 1.3
     # σ added by a surface seen at incidence θ, mm at 1 m, × z^1.5 θ²/(π/2 − θ)²: Fankhauser
-    # et al. 2015 (module doc): +0.4 mm at 60°, +1.2 at 70°, +6.4 at 80° (1 m). 0 = range only
-    # (the bed before 2026-12-15 13:30)
+    # et al. 2015's 0.1 mm (module doc, read in Kinect_Smoothing's _axial_noise_pf): +0.4 mm
+    # at 60°, +1.2 at 70°, +6.4 at 80° (1 m). 0 = range only (the bed before 2026-12-15 13:30)
     sigma_incidence: float = 0.1
     # incidence angle (deg) the term is evaluated at most: grazing pixels (the model diverges at
     # 90°) get the 80° σ; past it the Kinect mostly returns flying or no pixels anyway
@@ -114,7 +125,9 @@ class DepthNoise:
         zm = np.asarray(z_mm, dtype=np.float64) / 1000.0
         th = np.minimum(np.asarray(theta, dtype=np.float64), np.radians(self.incidence_max_deg))
         angle = th ** 2 / (np.pi / 2 - th) ** 2
-        return np.asarray(self.sigma_at_1m * zm ** 2
+        c0, c1, c2 = RANGE_TERM_MM
+        shape = (c0 + c1 * zm + c2 * zm ** 2) / (c0 + c1 + c2)  # 1 at 1 m
+        return np.asarray(self.sigma_at_1m * shape
                           + self.sigma_incidence * np.abs(zm) ** 1.5 * angle)
 
     def apply(self, depth_mm: NDArray, rng: np.random.Generator,

@@ -18,10 +18,12 @@ INTR = (CAM.fx, CAM.fy, CAM.cx, CAM.cy)
 
 
 def _expected_sigma(z_mm: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """σ_z = 1.5 mm · z² + 0.1 mm · z^1.5 · θ²/(π/2 − θ)², z in m, θ capped at 80°."""
+    """Fankhauser et al. 2015: σ_z = 1.5 − 0.5 z + 0.3 z² + 0.1 z^1.5 · θ²/(π/2 − θ)² mm, z in
+    m, θ capped at 80° (as read in Kinect_Smoothing's _axial_noise_pf; see
+    drivers/sim/depth_noise.py)."""
     z = z_mm / 1000.0
     th = np.minimum(theta, np.radians(80.0))
-    return 1.5 * z ** 2 + 0.1 * z ** 1.5 * th ** 2 / (np.pi / 2 - th) ** 2
+    return 1.5 - 0.5 * z + 0.3 * z ** 2 + 0.1 * z ** 1.5 * th ** 2 / (np.pi / 2 - th) ** 2
 
 
 def _plane(tilt_deg: float, through_mm: float = 1100.0) -> tuple[np.ndarray, np.ndarray]:
@@ -51,14 +53,16 @@ def _measured(noise: DepthNoise, ideal: np.ndarray, frames: int = 3) -> np.ndarr
 BARE = dict(dropout=0.0, holes=0, flying=0.0)
 
 
-@pytest.mark.parametrize(("tilt", "lo_deg", "hi_deg"), [
-    (0.0, 0.0, 25.0),     # facing the camera: the range term alone
-    (55.0, 45.0, 60.0),   # a head's flank
-    (55.0, 60.0, 75.0),   # steeper: the angle term now larger than the range term
+@pytest.mark.parametrize(("tilt", "lo_deg", "hi_deg", "through"), [
+    (0.0, 0.0, 25.0, 1100.0),   # facing the camera: the range term alone
+    (0.0, 0.0, 25.0, 700.0),    # near: 1.30 mm (range² alone would give 0.74)
+    (0.0, 0.0, 25.0, 2500.0),   # far: 2.13 mm (range² alone: 9.4)
+    (55.0, 45.0, 60.0, 1100.0),   # a head's flank
+    (55.0, 60.0, 75.0, 1100.0),   # steeper: the angle term now larger than the range term
 ])
-def test_axial_noise_follows_range_and_incidence(tilt: float, lo_deg: float, hi_deg: float
-                                                 ) -> None:
-    ideal, theta = _plane(tilt)
+def test_axial_noise_follows_range_and_incidence(tilt: float, lo_deg: float, hi_deg: float,
+                                                 through: float) -> None:
+    ideal, theta = _plane(tilt, through)
     meas = _measured(DepthNoise(**BARE), ideal)  # type: ignore[arg-type]
     sel = np.zeros(ideal.shape, bool)
     sel[2:-2, 2:-2] = True
@@ -71,8 +75,8 @@ def test_axial_noise_follows_range_and_incidence(tilt: float, lo_deg: float, hi_
 
 
 def test_a_tilted_plane_is_noisier_than_a_flat_one_at_the_same_range() -> None:
-    """At the same depth (1.1 m, the cell's), a plane seen at ~70° gives ~1.8× the σ of one
-    facing the camera (3.2 vs 1.8 mm); without the angle term both get the range term's."""
+    """At the same depth (1.1 m, the cell's), a plane seen at ~70° gives ~2.1× the σ of one
+    facing the camera (2.7 vs 1.3 mm); without the angle term both get the range term's."""
     flat, _ = _plane(0.0)
     tilted, th_t = _plane(70.0)
     centre = np.zeros(flat.shape, bool)
