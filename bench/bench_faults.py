@@ -15,7 +15,16 @@ Run: ``.venv/bin/python bench/bench_faults.py [--cycles 1000] [--share 0.05] [--
    driver side (how far apart consecutive samples arrive): a ratio well below 1 means the
    interposer does not reorder or bunch what the supervisor sees.
 
-Without ``--model`` a small policy is trained first from direct demonstrations.
+3. The no-learning baseline through the same soak (``--baseline-cycles``, default the same
+   ``--cycles``, 0 = skip): the supervisor restarted serving the centroid rule
+   (``cellctl.experiment.baselines.CentroidRule``, its one threshold the teaching
+   demonstrations' median; ``bench/centroid_supervisor.py``), the same seed, so the same fault
+   schedule. Printed beside the learned soak: successes per cycle, faults survived per fault
+   injected and unsafe events (0 on both, or the bench fails), with the learned/baseline
+   ratio of each.
+
+Without ``--model`` a small policy is trained first from direct demonstrations (with a
+``--model`` the centroid rule's threshold is ``--centroid-spt``, raw counts).
 """
 
 from __future__ import annotations
@@ -31,8 +40,10 @@ from typing import Any
 import numpy as np
 
 
-def train_small(out: Path) -> Path:
+def train_small(out: Path) -> tuple[Path, float]:
+    """A small model, and the centroid rule's threshold from the same demonstrations."""
     from cellctl.core.clock import FakeClock
+    from cellctl.experiment.baselines import median_threshold
     from cellctl.teach.direct import direct_demos
     from drivers.sim.teacher import SimTeacher
     from drivers.sim.world import World
@@ -41,7 +52,25 @@ def train_small(out: Path) -> Path:
     gen = direct_demos(World.from_options({"seed": 3}, FakeClock()),
                        SimTeacher(seed=4, inconsistent_share=0.06), 80)
     train(gen.demos, out, TrainOptions(seed=0))
-    return out
+    return out, median_threshold(gen.demos.actions, gen.labels)
+
+
+class _CentroidProc:
+    """rig.Proc for the baseline soak: the supervisor's child runs bench/centroid_supervisor.py
+    (the centroid rule) instead of cellctl.cli; every other process as before."""
+
+    def __init__(self, real: Any) -> None:
+        self.real = real
+
+    def __call__(self, name: str, module: str, args: list[str], log: Path,
+                 child_opts: list[str] | None = None) -> Any:
+        if name.startswith("supervisor") and module == "cellctl.cli":
+            module = "centroid_supervisor"
+        return self.real(name, module, args, log, child_opts)
+
+
+def _per_cycle(n: int, cycles: int) -> float:
+    return n / cycles if cycles else float("nan")
 
 
 def _pct(a: np.ndarray, q: float) -> float:
@@ -96,6 +125,9 @@ async def main_async(args: argparse.Namespace, work: Path, model: Path) -> int:
         added = np.array([seen_s[q] - d_side[q] for q in both]) * 1e3
         gaps = np.diff(np.array([d_side[q] for q in sorted(d_side)])) * 1e3
         gaps = gaps[gaps > 0]
+        base = None
+        if args.baseline_cycles:
+            base = await _baseline_soak(rig, args, progress)
     print(f"soak: {args.cycles} cycles at rate {args.rate:g}, faults in {args.share:.0%} "
           f"(seed {args.seed})")
     for line in rep.lines():
@@ -111,7 +143,48 @@ async def main_async(args: argparse.Namespace, work: Path, model: Path) -> int:
     print(f"  ratio added/interval: p50 {_pct(added, 50) / _pct(gaps, 50):.2f}, p99 "
           f"{_pct(added, 99) / _pct(gaps, 50):.2f}")
     ok = not rep.unsafe and not rep.lost and not rep.errors
+    if base is not None:
+        n = args.baseline_cycles
+        print(f"baseline: the centroid rule (threshold {args.centroid_spt:.1f}) through the same "
+              f"soak, {n} cycles (seed {args.seed}):")
+        for line in base.lines():
+            print("  " + line)
+        for u in base.unsafe[:20]:
+            print("  unsafe: " + u)
+        for what, la, lb in (
+                ("successes per cycle", _per_cycle(rep.successes, rep.cycles),
+                 _per_cycle(base.successes, base.cycles)),
+                ("faults survived per fault injected", _per_cycle(rep.survived, rep.injected),
+                 _per_cycle(base.survived, base.injected)),
+                ("unsafe events", float(len(rep.unsafe)), float(len(base.unsafe)))):
+            ratio = la / lb if lb else (float("inf") if la else float("nan"))
+            print(f"  {what}: learned {la:.3f}, centroid rule {lb:.3f}, ratio "
+                  f"learned/baseline {ratio:.2f}")
+        ok = ok and not base.unsafe and not base.lost and not base.errors
     return 0 if ok else 1
+
+
+async def _baseline_soak(rig: Any, args: argparse.Namespace, progress: Any) -> Any:
+    """The same soak with the supervisor serving the centroid rule (module doc, 3)."""
+    import os
+    import sys
+
+    from cellctl.faults import rig as rig_mod
+    from cellctl.faults.soak import soak
+
+    here = str(Path(__file__).resolve().parent)
+    os.environ["PYTHONPATH"] = os.pathsep.join(
+        [here, *filter(None, [os.environ.get("PYTHONPATH")])])
+    os.environ["CELLCTL_BENCH_CENTROID_SPT"] = repr(float(args.centroid_spt))
+    sys.path.insert(0, here)
+    real = rig_mod.Proc
+    rig_mod.Proc = _CentroidProc(real)  # type: ignore[misc, assignment]
+    try:
+        await rig.start_supervisor({})
+        return await soak(rig, args.baseline_cycles, share=args.share, seed=args.seed,
+                          progress=progress)
+    finally:
+        rig_mod.Proc = real  # type: ignore[misc]
 
 
 def main() -> int:
@@ -123,9 +196,22 @@ def main() -> int:
     ap.add_argument("--clean", type=int, default=20, help="clean cycles first, in which the "
                     "interposer's own latency is measured")
     ap.add_argument("--model", type=Path, help="a trained model (default: train a small one)")
+    ap.add_argument("--baseline-cycles", type=int, default=None, help="cycles of the centroid "
+                    "rule's soak (default: --cycles; 0 = no baseline)")
+    ap.add_argument("--centroid-spt", type=float, default=None, help="the centroid rule's "
+                    "threshold, raw counts (default: the small model's demonstrations' median)")
     args = ap.parse_args()
+    if args.baseline_cycles is None:
+        args.baseline_cycles = args.cycles
+    if args.baseline_cycles and args.model and args.centroid_spt is None:
+        ap.error("--model needs --centroid-spt for the baseline (or --baseline-cycles 0)")
     with tempfile.TemporaryDirectory(prefix="bench-faults-") as tmp:
-        model = args.model or train_small(Path(tmp) / "model")
+        if args.model:
+            model = args.model
+        else:
+            model, spt = train_small(Path(tmp) / "model")
+            if args.centroid_spt is None:
+                args.centroid_spt = spt
         return asyncio.run(main_async(args, Path(tmp) / "work", model))
 
 
