@@ -69,6 +69,13 @@ class _CentroidProc:
         return self.real(name, module, args, log, child_opts)
 
 
+def _show(rep: Any) -> None:
+    for line in rep.lines():
+        print("  " + line)
+    for u in rep.unsafe[:20]:
+        print("  unsafe: " + u)
+
+
 def _per_cycle(n: int, cycles: int) -> float:
     return n / cycles if cycles else float("nan")
 
@@ -130,10 +137,7 @@ async def main_async(args: argparse.Namespace, work: Path, model: Path) -> int:
             base = await _baseline_soak(rig, args, progress)
     print(f"soak: {args.cycles} cycles at rate {args.rate:g}, faults in {args.share:.0%} "
           f"(seed {args.seed})")
-    for line in rep.lines():
-        print("  " + line)
-    for u in rep.unsafe[:20]:
-        print("  unsafe: " + u)
+    _show(rep)
     print(f"interposer, tactile sample driver side → supervisor side (ms), over {args.clean} "
           f"clean cycles before the soak ({clean.successes} successes):")
     print(f"  added   p50 {_pct(added, 50):6.2f}  p99 {_pct(added, 99):6.2f}  max "
@@ -147,10 +151,7 @@ async def main_async(args: argparse.Namespace, work: Path, model: Path) -> int:
         n = args.baseline_cycles
         print(f"baseline: the centroid rule (threshold {args.centroid_spt:.1f}) through the same "
               f"soak, {n} cycles (seed {args.seed}):")
-        for line in base.lines():
-            print("  " + line)
-        for u in base.unsafe[:20]:
-            print("  unsafe: " + u)
+        _show(base)
         for what, la, lb in (
                 ("successes per cycle", _per_cycle(rep.successes, rep.cycles),
                  _per_cycle(base.successes, base.cycles)),
