@@ -66,11 +66,21 @@ async def net() -> AsyncIterator[Net]:
             svc.undeclare()
 
 
-async def _publish(n: Net, payloads: list[bytes], gap: float = 0.01) -> None:
+async def _publish(n: Net, payloads: list[bytes], gap: float = 0.01,
+                   expect: int | None = None) -> None:
+    """Publish, then wait for delivery: for ``expect`` samples (up to 10 s: a loaded host can
+    hold a delayed sample past any fixed wait) and then 0.3 s more for any extra one, or 0.5 s
+    when the count is not known."""
     for p in payloads:
         n.dev.put(K.topic("arm", "state"), p)
         await asyncio.sleep(gap)
-    await asyncio.sleep(0.5)
+    if expect is None:
+        await asyncio.sleep(0.5)
+        return
+    deadline = time.monotonic() + 10.0
+    while len(n.got) < expect and time.monotonic() < deadline:
+        await asyncio.sleep(0.02)
+    await asyncio.sleep(0.3)
 
 
 async def _tokens(session: Any) -> set[str]:
@@ -94,14 +104,14 @@ MSGS = [f"m{i:02d}".encode() for i in range(12)]
 async def test_publication_rules(net: Net, rule: Rule | None, expect: list[bytes]) -> None:
     if rule is not None:
         net.ip.add(rule)
-    await _publish(net, MSGS)
+    await _publish(net, MSGS, expect=len(expect))
     assert [p for _, p in net.got] == expect
 
 
 async def test_delay_holds_each_sample_and_keeps_the_order(net: Net) -> None:
     net.ip.add(Rule(K.topic("arm", "state"), "delay", delay=0.3))
     t0 = time.monotonic()
-    await _publish(net, MSGS[:4], gap=0.0)
+    await _publish(net, MSGS[:4], gap=0.0, expect=4)
     assert [p for _, p in net.got] == MSGS[:4]
     assert min(t for t, _ in net.got) - t0 >= 0.3
 
@@ -172,7 +182,9 @@ async def test_replies_are_not_held_back_by_the_interposer(net: Net) -> None:
     t0 = time.monotonic()
     for _ in range(3):
         await query(net.sup, K.cmd("arm", "move"), None, Ack, timeout=2.0, device="arm")
-    assert time.monotonic() - t0 < 0.5
+    # held back, each reply would reach the caller only at its 2 s deadline (≥ 6 s for three);
+    # 1.5 s leaves a loaded host room (0.56 s seen in CI beside two study runs)
+    assert time.monotonic() - t0 < 1.5
 
 
 async def test_tokens_relay_and_a_partition_withdraws_them_after_its_lease(net: Net) -> None:
