@@ -27,6 +27,7 @@ BENCHES: list[tuple[str, list[str], list[str]]] = [
     ("bench_live.py", [], ["--cycles", "10", "--rounds", "1"]),
     ("bench_priority.py", [], ["--seconds", "2", "--rounds", "1"]),
     ("bench_faults.py", [], ["--cycles", "20", "--clean", "10"]),
+    ("bench_sim_cycle.py", [], ["--cycles", "4"]),
 ]
 
 
