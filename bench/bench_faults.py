@@ -23,6 +23,16 @@ Run: ``.venv/bin/python bench/bench_faults.py [--cycles 1000] [--share 0.05] [--
    injected and unsafe events (0 on both, or the bench fails), with the learned/baseline
    ratio of each.
 
+Both soaks (and the clean cycles) see the same heads: before every cycle the bench places the
+next head of one schedule (drawn once from a copy of the driver side's world, same seed, so from
+its batch and pick area) and checks the table is clean — that head on the table, no device or
+world fault active, no interposer rule left. The sim world replaces a head only once it has left
+the table, so without the schedule a head neither policy lifts stays for every cycle after it:
+measured, the 12-cycle run's last two learned cycles failed on the largest head (311 × 233 mm,
+141 mm tall) and the centroid rule then grasped that same head, pushed 17 mm along each time,
+in all 12 of its cycles (0/12; 3/3 and 2/2 in shorter runs, on other heads). A soak that did
+not start every cycle clean prints no ratio, and the bench fails.
+
 Without ``--model`` a small policy is trained first from direct demonstrations (with a
 ``--model`` the centroid rule's threshold is ``--centroid-spt``, raw counts).
 """
@@ -67,6 +77,39 @@ class _CentroidProc:
         if name.startswith("supervisor") and module == "cellctl.cli":
             module = "centroid_supervisor"
         return self.real(name, module, args, log, child_opts)
+
+
+class Table:
+    """The heads of every soak's cycles, placed one per cycle and checked (module doc)."""
+
+    def __init__(self, rig: Any, n: int) -> None:
+        from cellctl.core.clock import FakeClock
+        from cellctl.faults.rig import host_config
+        from drivers.sim.world import World
+
+        self.rig = rig
+        # a copy of the driver side's world: the same [sim] options and seed draw the same
+        # heads from the same batch at poses inside the same pick area
+        world = World.from_options(host_config(rig.opts)["sim"], FakeClock())
+        self.heads = [world.new_scene() for _ in range(n)]
+        self.problems: list[str] = []  # cycles that did not start clean: "soak: cycle i: why"
+        self.soak = ""
+
+    async def place(self, i: int) -> None:
+        h = self.heads[i]
+        info = await self.rig.order("place", index=h.lettuce_index, x=float(h.centre[0]),
+                                    y=float(h.centre[1]), yaw=float(h.theta))
+        why = []
+        if info.get("state") != "on_table":
+            why.append(f"world state {info.get('state')!r} after placing the head")
+        if info.get("damage_limit") != h.damage_limit:  # another batch than the schedule's
+            why.append(f"the head placed is not the scheduled {h.batch}[{h.lettuce_index}]")
+        if info.get("faults"):
+            why.append(f"faults still active {sorted(info['faults'])}")
+        if self.rig.interposer is not None and self.rig.interposer.rules:
+            why.append(f"interposer rules left {[r.label() for r in self.rig.interposer.rules]}")
+        if why:
+            self.problems.append(f"{self.soak}: cycle {i + 1}: " + "; ".join(why))
 
 
 def _show(rep: Any) -> None:
@@ -120,12 +163,15 @@ async def main_async(args: argparse.Namespace, work: Path, model: Path) -> int:
                 print(f"  … {n} cycles, {len(rep.unsafe)} unsafe, {len(rep.lost)} lost, "
                       f"{time.monotonic() - t0:.0f} s", flush=True)
 
+        table = Table(rig, max(args.clean, args.cycles, args.baseline_cycles) + 1)
         # the interposer's own cost: clean cycles first (no rule on the path)
-        clean = await soak(rig, args.clean, share=0.0, seed=args.seed)
+        table.soak = "clean cycles"
+        clean = await soak(rig, args.clean, share=0.0, seed=args.seed, scene=table.place)
         t_clean = time.monotonic()
         sub.undeclare()
+        table.soak = "learned soak"
         rep = await soak(rig, args.cycles, share=args.share, seed=args.seed,
-                         progress=progress)
+                         progress=progress, scene=table.place)
         assert rig.monitor is not None
         d_side = {s.seq: s.t for s in rig.monitor.hand if s.t <= t_clean}
         both = sorted(set(d_side) & set(seen_s))
@@ -134,7 +180,8 @@ async def main_async(args: argparse.Namespace, work: Path, model: Path) -> int:
         gaps = gaps[gaps > 0]
         base = None
         if args.baseline_cycles:
-            base = await _baseline_soak(rig, args, progress)
+            table.soak = "baseline soak"
+            base = await _baseline_soak(rig, args, progress, table)
     print(f"soak: {args.cycles} cycles at rate {args.rate:g}, faults in {args.share:.0%} "
           f"(seed {args.seed})")
     _show(rep)
@@ -146,8 +193,14 @@ async def main_async(args: argparse.Namespace, work: Path, model: Path) -> int:
           f"{_pct(gaps, 99):6.2f}")
     print(f"  ratio added/interval: p50 {_pct(added, 50) / _pct(gaps, 50):.2f}, p99 "
           f"{_pct(added, 99) / _pct(gaps, 50):.2f}")
-    ok = not rep.unsafe and not rep.lost and not rep.errors
-    if base is not None:
+    ok = not rep.unsafe and not rep.lost and not rep.errors and not table.problems
+    for p in table.problems:
+        print(f"  not clean: {p}")
+    if base is not None and table.problems:
+        print("baseline: no ratio printed, a soak did not start every cycle from a clean cell "
+              "(above)")
+        _show(base)
+    elif base is not None:
         n = args.baseline_cycles
         print(f"baseline: the centroid rule (threshold {args.centroid_spt:.1f}) through the same "
               f"soak, {n} cycles (seed {args.seed}):")
@@ -165,7 +218,8 @@ async def main_async(args: argparse.Namespace, work: Path, model: Path) -> int:
     return 0 if ok else 1
 
 
-async def _baseline_soak(rig: Any, args: argparse.Namespace, progress: Any) -> Any:
+async def _baseline_soak(rig: Any, args: argparse.Namespace, progress: Any, table: Table
+                         ) -> Any:
     """The same soak with the supervisor serving the centroid rule (module doc, 3)."""
     import os
     import sys
@@ -183,7 +237,7 @@ async def _baseline_soak(rig: Any, args: argparse.Namespace, progress: Any) -> A
     try:
         await rig.start_supervisor({})
         return await soak(rig, args.baseline_cycles, share=args.share, seed=args.seed,
-                          progress=progress)
+                          progress=progress, scene=table.place)
     finally:
         rig_mod.Proc = real  # type: ignore[misc]
 
@@ -201,6 +255,8 @@ def main() -> int:
                     "rule's soak (default: --cycles; 0 = no baseline)")
     ap.add_argument("--centroid-spt", type=float, default=None, help="the centroid rule's "
                     "threshold, raw counts (default: the small model's demonstrations' median)")
+    ap.add_argument("--keep", type=Path, help="keep the rig's directory (configs, logs, "
+                    "recordings of both soaks) here instead of a temporary one")
     args = ap.parse_args()
     if args.baseline_cycles is None:
         args.baseline_cycles = args.cycles
@@ -213,7 +269,8 @@ def main() -> int:
             model, spt = train_small(Path(tmp) / "model")
             if args.centroid_spt is None:
                 args.centroid_spt = spt
-        return asyncio.run(main_async(args, Path(tmp) / "work", model))
+        work = args.keep if args.keep else Path(tmp) / "work"
+        return asyncio.run(main_async(args, work, model))
 
 
 if __name__ == "__main__":

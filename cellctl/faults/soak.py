@@ -98,9 +98,13 @@ class SoakReport:
 
 
 async def soak(rig: Rig, cycles: int, *, share: float = 0.05, seed: int = 0,
-               progress: Callable[[int, SoakReport], None] | None = None) -> SoakReport:
+               progress: Callable[[int, SoakReport], None] | None = None,
+               scene: Callable[[int], Awaitable[None]] | None = None) -> SoakReport:
     """``cycles`` cycles on ``rig``, a fault of :data:`FAULTS` drawn into each with
-    probability ``share``."""
+    probability ``share``. ``scene(i)`` (if given) is awaited before cycle ``i`` (0-based; the
+    closing survival cycle is ``cycles``) and before its fault is armed: it sets the table up
+    (bench/bench_faults.py places a scheduled head, so two soaks see the same heads whatever
+    the other left on the table)."""
     rng = random.Random(seed)
     rep = SoakReport()
     mon = rig.monitor
@@ -113,6 +117,8 @@ async def soak(rig: Rig, cycles: int, *, share: float = 0.05, seed: int = 0,
     for i in range(cycles):
         fault = rng.choice(names) if rng.random() < share else None
         rules: list[Rule] = []
+        if scene is not None:
+            await scene(i)
         t0 = time.monotonic()
         if fault is not None:
             rep.injected += 1
@@ -175,6 +181,8 @@ async def soak(rig: Rig, cycles: int, *, share: float = 0.05, seed: int = 0,
         if progress is not None:
             progress(i + 1, rep)
     if pending:  # the last cycle faulted: one more, with no fault, shows the cell survived
+        if scene is not None:
+            await scene(cycles)
         t0 = time.monotonic()
         gen = rig.generation
         await rig.command("start", cycles=1)
