@@ -11,6 +11,7 @@ checks the supervisor's verify against the world's truth on every cycle.
 
 from __future__ import annotations
 
+import asyncio
 import collections
 from pathlib import Path
 from typing import Any
@@ -85,6 +86,53 @@ async def test_embedded_run_completes_cycles_and_records(model_dir: Path, tmp_pa
     lines = summary_lines(result)
     assert lines[0].startswith("cycles 6, successes ")
     assert any(line.startswith("recording: ") for line in lines)
+
+
+class _LateInbox:
+    """The supervisor's tactile inbox, its samples handed over ``late`` s (wall) late once
+    per close: what a loaded host does to zenoh's delivery threads while the event loop, the
+    bridge with it, runs on (measured beside 3 busy threads: the supervisor's receipt 0.3-1.6 s
+    behind the publish, the world running on meanwhile)."""
+
+    def __init__(self, inner: Any, decode: Any, late: float) -> None:
+        self.inner, self.decode, self.late = inner, decode, late
+        self.closing = False
+        self.delayed = 0
+
+    async def get(self) -> Any:
+        raw = await self.inner.get()
+        closing = bool(self.decode(raw).closing)
+        if closing and not self.closing:
+            self.delayed += 1
+            await asyncio.sleep(self.late)  # wall time: the loop (and the sim) run on
+        self.closing = closing
+        return raw
+
+    def undeclare(self) -> None:
+        self.inner.undeclare()
+
+
+@pytest.mark.timeout(90)
+async def test_a_late_tactile_delivery_does_not_fault_the_embedded_cell(
+        model_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """150 ms of wall time is well under the 0.5 s watchdog on a real cell; at rate 5 the sim
+    world would run 0.75 s on while the supervisor sees nothing: the embedded clock holds the
+    world to what the supervisor has taken (cellctl.run.ViewLeash)."""
+    from drivers.clients import HandClient
+
+    inboxes: list[_LateInbox] = []
+    real = HandClient.tactile
+
+    def tactile(self: HandClient, maxsize: int = 512) -> Any:
+        inboxes.append(_LateInbox(real(self, maxsize), self.decode, 0.15))
+        return inboxes[-1]
+
+    monkeypatch.setattr(HandClient, "tactile", tactile)
+    opts = EmbeddedOptions(cycles=2, rate=RATE, model=model_dir, data_dir=tmp_path)
+    result = await run_embedded(opts, echo=lambda _msg: None)
+    st = result["status"]
+    assert sum(i.delayed for i in inboxes) >= 2, "no close was delayed: the test tests nothing"
+    assert st["cycle_count"] == 2 and st["state"] == "idle", st.get("last_fault")
 
 
 @pytest.mark.slow
