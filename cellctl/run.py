@@ -21,7 +21,6 @@ import asyncio
 import contextlib
 import copy
 import json
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -88,53 +87,17 @@ EMBEDDED_HAND: dict[str, Any] = {"command_lag_min": 0.05, "command_lag_max": 0.1
                                  "deceleration": 10.0, "node": {"threshold_lead": 0.75}}
 
 
-#: sim s the embedded world may run past the newest tactile sample the supervisor has taken:
-#: well under its 0.5 s watchdog (settings.supervisor.tactile_stale), 8 samples at 40 Hz
-VIEW_MARGIN = 0.2
+def hold_to_view(sup: Any, clock: Any) -> None:
+    """Hold the sim ``clock`` (drivers.sim.clock.ViewLeash) to every tactile sample the
+    supervisor's tactile task takes (see ViewLeash: zenoh's delivery can lag a loaded host)."""
+    took = sup.tactile.record
 
+    def record(sample: Any, spt: Any) -> None:
+        clock.seen(float(sample.stamp))
+        if took is not None:
+            took(sample, spt)
 
-def view_leash(rate: float, margin: float = VIEW_MARGIN) -> Any:
-    """The embedded cell's clock (see :class:`ViewLeash`), built where the sim is imported."""
-    from drivers.sim.clock import LeashedClock
-
-    class ViewLeash(LeashedClock):
-        """The sim clock held to the hand bridge's pace (drivers/sim/clock.py) and to the
-        supervisor's view of the tactile stream as well. On a loaded host zenoh's delivery
-        threads can fall behind the event loop: measured beside 3 busy threads, the supervisor
-        took samples 0.3-1.6 s (wall) after the bridge published them while the bridge, and the
-        world with it, ran on. A wall delay counts ``rate`` times on the sim clock, so at rate
-        5 a 100 ms one passed the supervisor's 0.5 s watchdog mid-close (test_embedded failed
-        under load: "no tactile sample for 0.64 s"), where a real cell's would not. So the
-        world may not run more than ``margin`` past the newest sample the supervisor has taken
-        (:meth:`seen`); the bridge's own hold still applies, and a supervisor that stops
-        taking samples is let go after the clock's ``release`` like a silent bridge."""
-
-        def __init__(self) -> None:
-            super().__init__(rate)
-            self.margin = margin
-            self._asked = math.inf  # the bridge's latest hold
-            self._seen: float | None = None  # newest stamp the supervisor took
-
-        def _bound(self) -> float:
-            if self._seen is None or self._asked == math.inf:
-                return self._asked
-            return min(self._asked, self._seen + self.margin)
-
-        def hold(self, limit: float) -> None:
-            self._asked = float(limit)
-            super().hold(self._bound())
-
-        def seen(self, stamp: float) -> None:
-            """The supervisor took the sample stamped ``stamp`` (sim s)."""
-            if self._asked != math.inf and (self._seen is None or stamp > self._seen):
-                self._seen = float(stamp)
-                super().hold(self._bound())
-
-        def let_go(self) -> None:
-            self._asked = math.inf
-            super().let_go()
-
-    return ViewLeash()
+    sup.tactile.record = record
 
 
 def embedded_config(opts: EmbeddedOptions) -> cfgmod.Config:
@@ -206,24 +169,18 @@ async def run_embedded(opts: EmbeddedOptions, echo: Any = print,
     from cellctl.commands import CommandServer
     from cellctl.mcap_io import summarize
     from cellctl.supervisor import build
+    from drivers.sim.clock import ViewLeash
     from drivers.simcell import sim_cell
 
     cfg = embedded_config(opts)
-    clock = view_leash(opts.rate)
+    clock = ViewLeash(opts.rate)
     async with sim_cell(cfg, rate=opts.rate, seed=opts.seed, clock=clock) as cell:
         with open_session(BusConfig(connect=list(cell.bus.listen))) as session:
             policy = await ensure_policy(opts, cfg, session, cell, echo)
             cell.world.use_batch("test")
             cell.world.new_scene()
             sup = build(cfg, session, policy, clock=cell.clock)
-            took = sup.tactile.record  # every sample the supervisor's tactile task takes
-
-            def record(sample: Any, spt: Any) -> None:
-                clock.seen(float(sample.stamp))
-                if took is not None:
-                    took(sample, spt)
-
-            sup.tactile.record = record
+            hold_to_view(sup, clock)
             async with sup:
                 server = CommandServer(session, sup)
                 echo(f"cell {cfg.cell.cell_id} on {cell.bus.listen[0]} (try: cellctl status "

@@ -21,6 +21,10 @@ in ~33 ms whatever the cell PC does): while a frame renders the clock is ``pause
 capture's time, so a loaded host cannot turn a 20 ms render into a missed 5 s camera deadline at
 accelerated sim time (seen under load at rate 5–10: capture faults). The camera's own latency
 is the backend's ``latency``, slept on sim time before the render.
+
+Where the supervisor shares the process (``cellctl run``, in-process test rigs) the clock is a
+:class:`ViewLeash`: held to the supervisor's view of the tactile stream as well, since zenoh's
+delivery threads can fall behind the event loop on a loaded host.
 """
 
 from __future__ import annotations
@@ -134,4 +138,49 @@ class LeashedClock:
                 await asyncio.sleep(left / self.rate)
 
 
-__all__ = ["LeashedClock"]
+#: sim s the world may run past the newest tactile sample the supervisor has taken: well under
+#: its 0.5 s watchdog (settings.supervisor.tactile_stale), 8 samples at 40 Hz
+VIEW_MARGIN = 0.2
+
+
+class ViewLeash(LeashedClock):
+    """The sim clock held to the hand bridge's pace and to the supervisor's view of the tactile
+    stream as well. On a loaded host zenoh's delivery threads can fall behind the event loop:
+    measured beside 3 busy threads, the supervisor took samples 0.3-1.6 s (wall) after the
+    bridge published them while the bridge, and the world with it, ran on. A wall delay counts
+    ``rate`` times on the sim clock, so at rate 5 a 100 ms one passed the supervisor's 0.5 s
+    watchdog mid-close (test_embedded failed under load: "no tactile sample for 0.64 s"),
+    where a real cell's would not. So the world may not run more than ``margin`` past the
+    newest sample the supervisor has taken (:meth:`seen`); the bridge's own hold still applies,
+    and a supervisor that stops taking samples is let go after ``release`` like a silent
+    bridge."""
+
+    def __init__(self, rate: float = 1.0, margin: float = VIEW_MARGIN, **kw: float) -> None:
+        super().__init__(rate, **kw)
+        if not margin > 0:
+            raise ValueError(f"margin must be > 0 s, got {margin}")
+        self.margin = margin
+        self._asked = math.inf  # the bridge's latest hold
+        self._seen: float | None = None  # newest stamp the supervisor took
+
+    def _bound(self) -> float:
+        if self._seen is None or self._asked == math.inf:
+            return self._asked
+        return min(self._asked, self._seen + self.margin)
+
+    def hold(self, limit: float) -> None:
+        self._asked = float(limit)
+        super().hold(self._bound())
+
+    def seen(self, stamp: float) -> None:
+        """The supervisor took the sample stamped ``stamp`` (sim s)."""
+        if self._asked != math.inf and (self._seen is None or stamp > self._seen):
+            self._seen = float(stamp)
+            super().hold(self._bound())
+
+    def let_go(self) -> None:
+        self._asked = math.inf
+        super().let_go()
+
+
+__all__ = ["VIEW_MARGIN", "LeashedClock", "ViewLeash"]

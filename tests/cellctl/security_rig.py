@@ -166,12 +166,15 @@ async def driver_nodes(files: ProductionFiles, *, rate: float = 5.0
     identity, sharing one sim world; yields the world and its clock. The clock is the sim's
     leashed one, as in `cellctl run` and the fault harness's production rig: on a plain scaled
     clock a loaded host's hiccups, times the rate, reached the supervisor's device deadlines
-    (3 of 4 runs beside 3 busy loops: camera call > 3.0 s, no tactile sample for 0.55 s)."""
+    (3 of 4 runs beside 3 busy loops: camera call > 3.0 s, no tactile sample for 0.55 s). It is
+    the view leash as in `cellctl run`: a supervisor built in this process on it should be held
+    to its view of the tactile stream (cellctl.run.hold_to_view; once seen in CI beside two study
+    runs without: no tactile sample for 0.52 s mid-close)."""
     from drivers.cli import run_driver
-    from drivers.sim.clock import LeashedClock
+    from drivers.sim.clock import ViewLeash
     from drivers.simcell import build_world
 
-    clock = LeashedClock(rate)  # the world waits for the hand bridge and for renders
+    clock = ViewLeash(rate)  # the world waits for the hand bridge, renders and the supervisor
     world = build_world(files.cell, clock)
     world.new_scene()
     stop = asyncio.Event()

@@ -117,7 +117,7 @@ async def test_a_late_tactile_delivery_does_not_fault_the_embedded_cell(
         model_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """150 ms of wall time is well under the 0.5 s watchdog on a real cell; at rate 5 the sim
     world would run 0.75 s on while the supervisor sees nothing: the embedded clock holds the
-    world to what the supervisor has taken (cellctl.run.ViewLeash)."""
+    world to what the supervisor has taken (drivers.sim.clock.ViewLeash)."""
     from drivers.clients import HandClient
 
     inboxes: list[_LateInbox] = []

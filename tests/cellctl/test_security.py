@@ -81,6 +81,7 @@ async def test_production_cell_cycles_and_refuses_every_abuse(
         tmp_path: Path, model_dir: Path, capsys: pytest.CaptureFixture[str],
         monkeypatch: pytest.MonkeyPatch) -> None:
     from cellctl.cli import main as cli_main
+    from cellctl.run import hold_to_view
     from cellctl.supervisor import build
     from policies.policy import Policy
 
@@ -93,6 +94,7 @@ async def test_production_cell_cycles_and_refuses_every_abuse(
     with open_session(files.supervisor_bus) as s:
         async with driver_nodes(files, rate=RATE) as (world, clock):
             sup = build(files.cell, s, policy, clock=clock)
+            hold_to_view(sup, clock)
             async with sup:
                 server = CommandServer(s, sup)
                 assert server.authenticated

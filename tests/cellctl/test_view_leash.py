@@ -1,4 +1,4 @@
-"""The embedded cell's clock (cellctl.run.view_leash): the world may run no further than a
+"""The embedded cell's clock (drivers.sim.clock.ViewLeash): the world may run no further than a
 margin past the newest tactile sample the supervisor took, the bridge's own hold still applies,
 and a supervisor that stops taking samples is let go like a silent bridge (no deadlock)."""
 
@@ -7,7 +7,7 @@ from __future__ import annotations
 import asyncio
 import time
 
-from cellctl.run import view_leash
+from drivers.sim.clock import ViewLeash
 
 RATE = 50.0  # sim s per wall s: the holds below are reached within a few wall ms
 
@@ -21,7 +21,7 @@ async def _run_for(clock: object, wall: float) -> float:
 
 
 async def test_the_world_waits_for_what_the_supervisor_took() -> None:
-    clock = view_leash(RATE, margin=0.2)
+    clock = ViewLeash(RATE, margin=0.2)
     clock.hold(5.0)  # the bridge asks for a sample due at ~5 s
     clock.seen(1.0)  # the supervisor has taken the one stamped 1.0 s
     assert await _run_for(clock, 0.3) == 1.2  # 15 s of sim at RATE: held at 1.0 + margin
@@ -34,7 +34,7 @@ async def test_the_world_waits_for_what_the_supervisor_took() -> None:
 
 
 async def test_no_view_before_the_first_sample_and_after_the_bridge_let_go() -> None:
-    clock = view_leash(RATE, margin=0.2)
+    clock = ViewLeash(RATE, margin=0.2)
     clock.hold(3.0)
     assert await _run_for(clock, 0.2) == 3.0  # nothing taken yet: only the bridge's hold
     clock.seen(1.0)
@@ -44,7 +44,7 @@ async def test_no_view_before_the_first_sample_and_after_the_bridge_let_go() -> 
 
 
 async def test_a_supervisor_that_stops_taking_samples_is_let_go() -> None:
-    clock = view_leash(RATE, margin=0.2)
+    clock = ViewLeash(RATE, margin=0.2)
     clock.hold(100.0)
     clock.seen(1.0)
     assert await _run_for(clock, 0.5) == 1.2
