@@ -463,8 +463,7 @@ class Supervisor:
         """The grip guard off; with ``wait`` an ease in flight is let finish (bounded by the
         hand's deadline, its errors handled by its own task), else it is cancelled."""
         g, self.tactile.hold = self.tactile.hold, None
-        if self.cycle is not None and g is not None:
-            self.cycle.hold_peak = max(self.cycle.hold_peak, g.peak)
+        self._keep_hold_peak(g)
         relief, self._relief = self._relief, None
         if relief is None or relief.done():
             return
@@ -494,8 +493,7 @@ class Supervisor:
         elif ev.kind == "fault":
             state = self.state
             self.tactile.hold = None
-            if self.cycle is not None and g is not None:
-                self.cycle.hold_peak = max(self.cycle.hold_peak, g.peak)
+            self._keep_hold_peak(g)
             self._tasks.append(asyncio.create_task(self._fault(GraspError(
                 f"the grip pressed past the pressure ceiling ({ev.reason}, in {state}); the "
                 "arm and hand are stopped with the head held. Take the head out of the "
@@ -503,6 +501,11 @@ class Supervisor:
                 "hand is stuck: restart the hand to re-zero it, or replace the finger), then "
                 "start", device="hand", finger=ev.finger + 1, sensor=ev.sensor + 1,
                 value=round(ev.value, 1), held_state=state))))
+
+    def _keep_hold_peak(self, g: HoldGuard | None) -> None:
+        """The cycle record keeps the highest reading a grip guard saw while it was armed."""
+        if self.cycle is not None and g is not None:
+            self.cycle.hold_peak = max(self.cycle.hold_peak, g.peak)
 
     async def _ease(self, guard: HoldGuard, by: list[float]) -> None:
         try:
@@ -512,10 +515,12 @@ class Supervisor:
                 return  # disarmed meanwhile (released, aborted): nothing left to ease
             self.tactile.hold = None
             self.emit("error", "grip_ease_failed", error=err.message)
-            self._tasks.append(asyncio.create_task(self._fault(GraspError(
+            fault = GraspError(
                 f"the grip pressed past the pressure ceiling while holding and the hand did "
                 f"not ease it ({err.message}); the arm and hand are stopped. Check the hand, "
-                "take the head out of the fingers, then start", device="hand"))))
+                "take the head out of the fingers, then start", device="hand")
+            fault.__cause__ = err  # as `raise … from err`: the fault is handed on, not raised
+            self._tasks.append(asyncio.create_task(self._fault(fault)))
             return
         guard.landed()
 
