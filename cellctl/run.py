@@ -87,6 +87,19 @@ EMBEDDED_HAND: dict[str, Any] = {"command_lag_min": 0.05, "command_lag_max": 0.1
                                  "deceleration": 10.0, "node": {"threshold_lead": 0.75}}
 
 
+def hold_to_view(sup: Any, clock: Any) -> None:
+    """Hold the sim ``clock`` (drivers.sim.clock.ViewLeash) to every tactile sample the
+    supervisor's tactile task takes (see ViewLeash: zenoh's delivery can lag a loaded host)."""
+    took = sup.tactile.record
+
+    def record(sample: Any, spt: Any) -> None:
+        clock.seen(float(sample.stamp))
+        if took is not None:
+            took(sample, spt)
+
+    sup.tactile.record = record
+
+
 def embedded_config(opts: EmbeddedOptions) -> cfgmod.Config:
     data: dict[str, Any] = {"cell": {"cell_id": "sim1", "data_dir": str(opts.data_dir)},
                             "hand": copy.deepcopy(EMBEDDED_HAND)}
@@ -156,15 +169,18 @@ async def run_embedded(opts: EmbeddedOptions, echo: Any = print,
     from cellctl.commands import CommandServer
     from cellctl.mcap_io import summarize
     from cellctl.supervisor import build
+    from drivers.sim.clock import ViewLeash
     from drivers.simcell import sim_cell
 
     cfg = embedded_config(opts)
-    async with sim_cell(cfg, rate=opts.rate, seed=opts.seed) as cell:
+    clock = ViewLeash(opts.rate)
+    async with sim_cell(cfg, rate=opts.rate, seed=opts.seed, clock=clock) as cell:
         with open_session(BusConfig(connect=list(cell.bus.listen))) as session:
             policy = await ensure_policy(opts, cfg, session, cell, echo)
             cell.world.use_batch("test")
             cell.world.new_scene()
             sup = build(cfg, session, policy, clock=cell.clock)
+            hold_to_view(sup, clock)
             async with sup:
                 server = CommandServer(session, sup)
                 echo(f"cell {cfg.cell.cell_id} on {cell.bus.listen[0]} (try: cellctl status "
