@@ -22,7 +22,7 @@ def test_the_working_trees_bridge_is_identical_to_itself(tmp_path: Path) -> None
 
 @pytest.mark.parametrize(("line", "changed"), [
     ("if mx[k] >= ceiling and mx[k] > hard_v:", "if mx[k] > ceiling and mx[k] > hard_v:"),
-    ("margin = self.cfg.free_margin if free else self.cfg.rise_margin",
+    ("margin = self.cfg.free_margin if free or yielding else self.cfg.rise_margin",
      "margin = self.cfg.rise_margin"),
     ("self.peak = list(self.spt)", "self.peak = [0.0, 0.0, 0.0]"),
 ])

@@ -96,6 +96,12 @@ class BridgeConfig:
     # head into the others (measured with a 40–130 ms late hand: the thumb's rise doubled
     # after the stop, one close in 200 reached 108)
     free_margin: float = 2.0
+    # raw counts the predicted peak must stay under the ceiling by: the fingers come to rest
+    # where the prediction put them, and a sensor at rest reads its pressure ± its noise
+    # (σ 0.7 counts in the sim after TakkTile's < 0.01 N, rounded to whole counts), so a grip
+    # predicted to settle at 99.6 read 101 (3 of 40 rate-20 runs of 120 closes). 3 counts is
+    # over 4σ of that noise with the half count of rounding
+    noise_margin: float = 3.0
     # rad a finger may travel after the bridge first sees it touch before a stop decided on
     # that sample can have taken effect: nothing can be predicted before the rise is seen, so
     # the bridge caps the closing speed v so that v·(stop latency) + v²/2a stays within it. 0.1
@@ -148,7 +154,7 @@ class BridgeConfig:
     def __post_init__(self) -> None:
         for name in ("contact_level", "saturation", "precurl_tolerance", "precurl_timeout",
                      "stall_timeout", "read_fail_limit", "max_sample_age", "rise_margin",
-                     "free_margin", "progress_time", "threshold_lead",
+                     "free_margin", "progress_time", "threshold_lead", "noise_margin",
                      "max_ceiling", "command_lag", "deceleration", "max_travel"):
             v = getattr(self, name)
             if v is None and name in ("command_lag", "deceleration"):
@@ -171,6 +177,11 @@ class BridgeConfig:
             if getattr(self, name) < 1.0:
                 raise ConfigError(f"hand.node.{name} must be >= 1 (it only adds caution), got "
                                   f"{getattr(self, name)}", field=f"hand.node.{name}")
+        if self.noise_margin >= self.max_ceiling:
+            raise ConfigError(f"hand.node.noise_margin {self.noise_margin} leaves no room under "
+                              f"the ceiling {self.max_ceiling}: every close would stop at once; "
+                              "set it to a few counts (the sensors' noise)",
+                              field="hand.node.noise_margin")
         if self.max_ceiling > self.saturation:
             raise ConfigError(f"hand.node.max_ceiling {self.max_ceiling} is above the sensor "
                               f"saturation {self.saturation}, where a sensor can no longer show "
@@ -234,6 +245,8 @@ class CloseRun:
         self.thr = [float(t) for t in cmd.thresholds]
         # a saturated sensor cannot show whether it passed the ceiling: saturation caps it
         self.ceiling = min(float(cmd.ceiling), cfg.saturation)
+        # what a prediction must stay under: the ceiling less the sensors' noise at rest
+        self.predict_below = self.ceiling - cfg.noise_margin
         # the fastest a finger may close: one first touching the food at this speed travels
         # max_travel before a stop decided on the touching sample takes effect
         self.speed_cap = safe_speed(cfg.max_travel, self.latency, self.decel_time)
@@ -318,6 +331,7 @@ class CloseRun:
             self.base = [[min(v, cap) for v in row] for row in rows]
         # --- stop decisions, in order of precedence (safety first)
         ceiling = self.ceiling
+        below = self.predict_below
         thr = self.thr
         # (plain loops and ifs, not max(): this runs on every sample; see the module's doc)
         hard = -1
@@ -357,6 +371,11 @@ class CloseRun:
             touched = self.touched
             contact = s.contact.tolist()
             free = False  # a finger not touching yet is still closing: it may land and push
+            # a touching finger opening while the close drives it shut is back-driven past its
+            # motor's stall: the head slides toward it, and the others' rise steepens once it
+            # stops giving way (sim: 3–6 counts a sample, then 12 in the stop's last travel:
+            # 102 at rest). Its rise is taken at the free margin too
+            yielding = False
             for k in range(N_FINGERS):
                 if not touched[k]:
                     touched[k] = self._touching(k, rows[k]) or any(contact[k])
@@ -364,7 +383,9 @@ class CloseRun:
                         self.touch_flex[k] = flex[k]
                     elif flex[k] - pflex[k] > 1e-6:
                         free = True
-            margin = self.cfg.free_margin if free else self.cfg.rise_margin
+                elif pflex[k] - flex[k] > 1e-6 and self.phase == CLOSING:
+                    yielding = True
+            margin = self.cfg.free_margin if free or yielding else self.cfg.rise_margin
             held, rested = self.held, self.rested
             for k in range(N_FINGERS):
                 hist = self.rises[k]
@@ -388,7 +409,7 @@ class CloseRun:
                     if vel[k] > v:
                         v = vel[k]
                     la = self.latency + v * self.decel_time
-                    if mx[k] + margin * rate * la >= ceiling:
+                    if mx[k] + margin * rate * la >= below:
                         self.lookahead = la
                         if not (free and self.phase == CLOSING and not held[k]):
                             return self._stop(s, "ceiling", k)

@@ -590,7 +590,9 @@ async def test_the_bridge_refuses_a_ceiling_above_its_own_maximum(ceiling: float
 @pytest.mark.parametrize(("field", "value"), [("rise_margin", 0.9), ("free_margin", 0.5),
                                               ("max_ceiling", 130.0),
                                               ("command_lag", -0.1), ("max_sample_age", 0.0),
-                                              ("rise_window", 0), ("deceleration", 0.0)])
+                                              ("rise_window", 0), ("deceleration", 0.0),
+                                              ("noise_margin", -1.0), ("noise_margin", 100.0),
+                                              ("noise_margin", float("nan"))])
 def test_bridge_latency_config_names_the_bad_field(field: str, value: Any) -> None:
     with pytest.raises(ConfigError, match=field):
         BridgeConfig(**{field: value})
@@ -624,6 +626,28 @@ async def test_a_free_finger_still_closing_doubles_the_caution(free_closing: boo
     assert after[0] == "velocity" and after[1][2] == 0.0 and after[1][0] > 0.0, after
     assert result.seq == expect + 1
 
+
+
+@pytest.mark.parametrize("yielding", [False, True])
+async def test_a_finger_giving_way_doubles_the_caution(yielding: bool) -> None:
+    """Finger 2 presses; finger 0 touches the head (a steady 20 counts) and, if yielding, opens
+    a little every sample while the close drives it shut: back-driven past its stall, the head
+    sliding toward it. The others' rise steepens once it stops giving way, so it is taken at
+    free_margin (2×): the stop comes earlier, and for the whole hand (finger 0 has touched)."""
+    p = ramps((0.0, 0.0, 6.0), starts=(0, 2, 2))
+    for i, s in enumerate(p):
+        s[0, 4] = 20.0
+    flex = [np.array([0.6 - (0.01 * i if yielding else 0.0), 0.3, 0.3], np.float32)
+            for i in range(N)]
+    mx = [float(s[2].max()) for s in p]
+    cfg = BridgeConfig()
+    margin = cfg.free_margin if yielding else cfg.rise_margin
+    latency = 0.025 + cfg.max_sample_age
+    expect = next(i for i in range(3, N) if mx[i] + margin * (mx[i] - mx[i - 1]) / 0.025
+                  * latency >= 100.0 - cfg.noise_margin)
+    hand = ScriptedHand(p, flex=flex)
+    result, _, _ = await run_close(hand, cmd((99.0, 99.0, 99.0), 100.0, timeout=5.0))
+    assert (result.reason, result.finger, result.seq) == ("ceiling", 2, expect)
 
 async def test_a_sample_the_bridge_refuses_costs_no_sleep_on_top_of_its_read() -> None:
     # a blind finger (below SENSOR_FLOOR) from sample 3 on: each refused sample is a failed

@@ -19,7 +19,8 @@ from drivers.messages import CloseCommand, TactileSample
 from drivers.reflex.bridge import NONE, SET_POSITION, SET_VELOCITY, STOP, BridgeConfig, CloseRun
 
 PERIOD = 1 / 32
-CFG = BridgeConfig(max_sample_age=1 / 32)
+# noise_margin 0: the arithmetic below is the rise rule alone (the margin has its own test)
+CFG = BridgeConfig(max_sample_age=1 / 32, noise_margin=0.0)
 
 
 def sample(seq: int, peaks: tuple[float, float, float] = (0.0, 0.0, 0.0), *,
@@ -60,6 +61,32 @@ def test_a_prediction_exactly_at_the_ceiling_stops() -> None:
     assert decisions(r, [sample(0, (30, 0, 0)), sample(1, (49.5, 0, 0))]) == [SET_VELOCITY,
                                                                                NONE]
 
+
+
+@pytest.mark.parametrize(("peak", "noise_margin", "expect"), [
+    (49.5, 3.0, STOP),   # 49.5 + 2.5·19.5 = 98.25: under the ceiling, not under it by 3
+    (49.0, 3.0, NONE),   # 49 + 47.5 = 96.5: 3.5 under
+    (49.5, 0.0, NONE),   # the same rise without the margin: 98.25 < 100
+    (50.0, 0.0, STOP),
+])
+def test_the_prediction_leaves_the_sensors_noise_under_the_ceiling(
+        peak: float, noise_margin: float, expect: int) -> None:
+    """A grip comes to rest where the prediction put it and then reads its pressure ± the
+    sensor's noise: a prediction must stay noise_margin under the ceiling."""
+    r = run(BridgeConfig(max_sample_age=1 / 32, noise_margin=noise_margin))
+    assert decisions(r, [sample(0, (30, 0, 0)), sample(1, (peak, 0, 0))]) == [SET_VELOCITY,
+                                                                              expect]
+    if expect == STOP:
+        assert (r.reason, r.finger) == ("ceiling", 0)
+
+
+def test_a_still_sensor_near_the_ceiling_is_not_a_predicted_stop() -> None:
+    # no rise, no prediction: a sensor resting at 98 (inside the margin) closes on; only the
+    # reading itself at the ceiling stops
+    r = run(BridgeConfig(max_sample_age=1 / 32, noise_margin=3.0))
+    out = decisions(r, [sample(0, (98, 0, 0)), sample(1, (98, 0, 0)), sample(2, (98, 0, 0)),
+                        sample(3, (100, 0, 0))])
+    assert out == [SET_VELOCITY, NONE, NONE, STOP] and r.reason == "ceiling"
 
 def test_the_rise_is_the_steepest_of_the_last_three() -> None:
     # a 20-count jump, then 2 counts a sample (mx = 18 + 2i): while the jump is among the last
