@@ -635,7 +635,7 @@ async def test_a_finger_giving_way_doubles_the_caution(yielding: bool) -> None:
     sliding toward it. The others' rise steepens once it stops giving way, so it is taken at
     free_margin (2×): the stop comes earlier, and for the whole hand (finger 0 has touched)."""
     p = ramps((0.0, 0.0, 6.0), starts=(0, 2, 2))
-    for i, s in enumerate(p):
+    for s in p:
         s[0, 4] = 20.0
     flex = [np.array([0.6 - (0.01 * i if yielding else 0.0), 0.3, 0.3], np.float32)
             for i in range(N)]
