@@ -268,7 +268,7 @@ EXPLAINED: tuple[tuple[str, str, str, str], ...] = (
      "equivalent: overwritten before anything reads it (each sample's significant pressures "
      "and maxima are computed into these lists in place, the first before any decision, and "
      "an abort computes them from its last sample before its stop copies them)"),
-    ("bridge", "CloseRun.step", r"hard = -2|best = -2|free = None|changed = None",
+    ("bridge", "CloseRun.step", r"hard = -2|best = -2|free = None|yielding = None|changed = None",
      "equivalent: any index below 0 is 'none'; the flags are only tested for truth"),
     ("bridge", "CloseRun.step", r"if vel\[k\] >= v:",
      "equivalent: at equal speeds either one is taken"),

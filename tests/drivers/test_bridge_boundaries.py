@@ -244,7 +244,7 @@ async def test_an_operator_stop_that_fails_reaches_the_operator() -> None:
 # ------------------------------------------------------------ config: every field, every way
 
 NON_NEGATIVE = ("contact_level", "precurl_tolerance", "precurl_timeout", "read_fail_limit",
-                "command_lag")
+                "command_lag", "noise_margin")
 POSITIVE = ("stall_timeout", "max_sample_age", "max_ceiling", "deceleration", "max_travel")
 MARGINS = ("rise_margin", "free_margin")
 
@@ -262,6 +262,8 @@ def _bad_cases() -> list[Any]:
         for bad in (lo - 1, hi + 1, 2.0, True, "3"):
             cases.append(pytest.param(name, bad, id=f"{name}-{bad!r}"))
     cases.append(pytest.param("max_ceiling", TACTILE_SATURATION + 1, id="ceiling-over-sat"))
+    # a margin as large as the ceiling would stop every close at its first rise
+    cases.append(pytest.param("noise_margin", 100.0, id="noise-margin-at-ceiling"))
     return cases
 
 
@@ -277,7 +279,8 @@ def test_every_bad_bridge_setting_is_refused_naming_its_field(name: str, value: 
     ("command_lag", None), ("deceleration", None), ("command_lag", 0.0), ("contact_level", 0),
     ("rise_margin", 1.0), ("free_margin", 1.0), ("max_ceiling", TACTILE_SATURATION),
     ("settle_samples", 0), ("settle_samples", 100), ("rise_window", 1), ("rise_window", 40),
-    ("max_travel", 1e-3), ("precurl_timeout", 0.0),
+    ("max_travel", 1e-3), ("precurl_timeout", 0.0), ("noise_margin", 0.0),
+    ("noise_margin", 99.0),
 ])
 def test_bridge_settings_at_their_limits_are_accepted(name: str, value: Any) -> None:
     assert getattr(BridgeConfig(**{name: value}), name) == value

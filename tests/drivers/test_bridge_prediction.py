@@ -16,7 +16,15 @@ import numpy as np
 import pytest
 
 from drivers.messages import CloseCommand, TactileSample
-from drivers.reflex.bridge import NONE, SET_POSITION, SET_VELOCITY, STOP, BridgeConfig, CloseRun
+from drivers.reflex.bridge import (
+    CLOSING,
+    NONE,
+    SET_POSITION,
+    SET_VELOCITY,
+    STOP,
+    BridgeConfig,
+    CloseRun,
+)
 
 PERIOD = 1 / 32
 # noise_margin 0: the arithmetic below is the rise rule alone (the margin has its own test)
@@ -522,3 +530,19 @@ def test_a_rise_of_one_count_a_second_is_foreseen(rise: float, expected: int) ->
     assert got == [SET_VELOCITY, expected]
     if expected == STOP:
         assert (r.reason, r.finger, r.lookahead) == ("ceiling", 0, 1 / 16)
+
+
+@pytest.mark.parametrize(("opened", "expected"), [
+    (1e-6, NONE),  # exactly the tolerance: not giving way; the rise margin: 48 + 45 = 93
+    (2e-6, STOP),  # past it: giving way, the free margin: 48 + 72 = 120 ≥ 100
+])
+def test_a_touching_finger_gives_way_only_past_a_micro_radian_a_sample(
+        opened: float, expected: int) -> None:
+    # every finger touches (contact flags) from the second sample on; finger 1 then opens
+    r = run()
+    assert r.step(_f64(sample(0, (30, 10, 10)), (0.0, opened, 0.0))) == SET_VELOCITY
+    assert r.step(_f64(sample(1, (30, 10, 10)), (0.0, opened, 0.0))) == NONE
+    assert r.phase == CLOSING and all(r.touched)
+    assert r.step(_f64(sample(2, (48, 10, 10)), (0.0, 0.0, 0.0))) == expected
+    if expected == STOP:
+        assert (r.reason, r.finger) == ("ceiling", 0)
