@@ -598,6 +598,17 @@ def test_bridge_latency_config_names_the_bad_field(field: str, value: Any) -> No
         BridgeConfig(**{field: value})
 
 
+def _predicted_stop(mx: list[float], cautious: bool, start: int) -> int:
+    """The first sample (from ``start``) whose one-sample rise, × the free margin if
+    ``cautious`` else the rise margin, over the stop latency (one 25 ms period + the oldest a
+    sample may be; no hand lag) would come within the noise margin of the ceiling (100)."""
+    cfg = BridgeConfig()
+    margin = cfg.free_margin if cautious else cfg.rise_margin
+    latency = 0.025 + cfg.max_sample_age
+    return next(i for i in range(start, N) if mx[i] + margin * (mx[i] - mx[i - 1]) / 0.025
+                * latency >= 100.0 - cfg.noise_margin)
+
+
 @pytest.mark.parametrize("free_closing", [False, True])
 async def test_a_free_finger_still_closing_doubles_the_caution(free_closing: bool) -> None:
     """Finger 2 presses; finger 0 has not touched. If finger 0 is still closing it may land
@@ -606,12 +617,7 @@ async def test_a_free_finger_still_closing_doubles_the_caution(free_closing: boo
     p = ramps((0.0, 0.0, 6.0), starts=(2, 2, 2))
     flex = [np.array([0.02 * i if free_closing else 0.0, 0.0, 0.0], np.float32)
             for i in range(N)]
-    mx = [float(s.max()) for s in p]
-    cfg = BridgeConfig()
-    margin = cfg.free_margin if free_closing else cfg.rise_margin
-    latency = 0.025 + cfg.max_sample_age
-    expect = next(i for i in range(1, N) if mx[i] + margin * (mx[i] - mx[i - 1]) / 0.025
-                  * latency >= 100.0)
+    expect = _predicted_stop([float(s.max()) for s in p], free_closing, start=1)
     hand = ScriptedHand(p, flex=flex)
     result, _, _ = await run_close(hand, cmd((99.0, 99.0, 99.0), 100.0, timeout=5.0))
     assert (result.reason, result.finger) == ("ceiling", 2)
@@ -627,7 +633,6 @@ async def test_a_free_finger_still_closing_doubles_the_caution(free_closing: boo
     assert result.seq == expect + 1
 
 
-
 @pytest.mark.parametrize("yielding", [False, True])
 async def test_a_finger_giving_way_doubles_the_caution(yielding: bool) -> None:
     """Finger 2 presses; finger 0 touches the head (a steady 20 counts) and, if yielding, opens
@@ -639,15 +644,11 @@ async def test_a_finger_giving_way_doubles_the_caution(yielding: bool) -> None:
         s[0, 4] = 20.0
     flex = [np.array([0.6 - (0.01 * i if yielding else 0.0), 0.3, 0.3], np.float32)
             for i in range(N)]
-    mx = [float(s[2].max()) for s in p]
-    cfg = BridgeConfig()
-    margin = cfg.free_margin if yielding else cfg.rise_margin
-    latency = 0.025 + cfg.max_sample_age
-    expect = next(i for i in range(3, N) if mx[i] + margin * (mx[i] - mx[i - 1]) / 0.025
-                  * latency >= 100.0 - cfg.noise_margin)
+    expect = _predicted_stop([float(s[2].max()) for s in p], yielding, start=3)
     hand = ScriptedHand(p, flex=flex)
     result, _, _ = await run_close(hand, cmd((99.0, 99.0, 99.0), 100.0, timeout=5.0))
     assert (result.reason, result.finger, result.seq) == ("ceiling", 2, expect)
+
 
 async def test_a_sample_the_bridge_refuses_costs_no_sleep_on_top_of_its_read() -> None:
     # a blind finger (below SENSOR_FLOOR) from sample 3 on: each refused sample is a failed
