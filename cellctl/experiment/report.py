@@ -53,12 +53,20 @@ def _peak_cell(value: Any, t: Any, phase: Any, finger: Any, sensor: Any) -> str:
             f"finger {int(finger) + 1} sensor {int(sensor) + 1}")
 
 
+def _guard_cell(r: dict[str, Any]) -> str:
+    # rows written before the grip guard's count was kept have neither field
+    if "hold_reliefs" not in r:
+        return "—"
+    return f"{int(r['hold_reliefs'])}, {float(r.get('hold_peak', 0.0)):.0f}"
+
+
 def peak_lines(res: dict[str, Any]) -> list[str]:
     """One row per bruised cycle of Fig. 7: where its highest true pressure and the highest
     reading the cell saw were (results.json's trial rows: peak_*, reading_*)."""
     lines = ["| policy | cycle | head | limit | highest true pressure (counts, s from the cycle's "
              "start, supervisor state, sensor) | head then | closing | highest reading the hand "
-             "reported |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "reported | grip guard: eases, highest reading it saw |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     n = 0
     for name, t in res["fig7"].items():
         for r in t.get("trials", []):
@@ -73,7 +81,8 @@ def peak_lines(res: dict[str, Any]) -> list[str]:
             lines.append(f"| {name} | {r['cycle']} | {r['lettuce']} | "
                          f"{float(r['damage_limit']):.0f} | {true} | "
                          f"{r.get('peak_world_state') or '—'} | "
-                         f"{'yes' if r.get('peak_closing') else 'no'} | {seen} |")
+                         f"{'yes' if r.get('peak_closing') else 'no'} | {seen} | "
+                         f"{_guard_cell(r)} |")
     return lines if n else ["No cycle bruised a head."]
 
 

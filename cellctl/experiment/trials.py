@@ -100,6 +100,10 @@ class Trial:
     reading_phase: str = ""
     reading_finger: int = -1
     reading_sensor: int = -1
+    # the grip guard (from the close's end to the release): how often it eased the fingers,
+    # and the highest raw reading it saw
+    hold_reliefs: int = 0
+    hold_peak: float = 0.0
 
     @property
     def success(self) -> bool:
@@ -256,7 +260,9 @@ async def run_trials(policy: Any, schedule: Schedule, *, rate: float = 5.0, seed
                         fault=str(ev.get("fault", "") or ""), grasp_u=u, grasp_v=v,
                         axis_error_deg=ang,
                         spt=[] if pol.last is None else [float(x) for x in pol.last.spt],
-                        intended_spt=intended, **peak_fields(t, timeline))
+                        intended_spt=intended,
+                        hold_reliefs=int(ev.get("hold_reliefs", 0)),
+                        hold_peak=float(ev.get("hold_peak", 0.0)), **peak_fields(t, timeline))
                     rows.append(trial)
                     if on_trial is not None:
                         on_trial(trial)
@@ -306,7 +312,8 @@ def tally(trials: list[Trial]) -> dict[str, Any]:
 # a bruised trial's identity and peaks, kept in a sweep's tally (which keeps no trial rows)
 _PEAK_KEYS = ("cycle", "lettuce", "damage_limit", "peak_pressure", "peak_t", "peak_phase",
               "peak_world_state", "peak_finger", "peak_sensor", "peak_closing", "reading_peak",
-              "reading_t", "reading_phase", "reading_finger", "reading_sensor")
+              "reading_t", "reading_phase", "reading_finger", "reading_sensor", "hold_reliefs",
+              "hold_peak")
 
 
 def trials_json(trials: list[Trial]) -> list[dict[str, Any]]:

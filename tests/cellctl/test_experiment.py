@@ -109,6 +109,11 @@ def test_each_trial_records_where_its_peak_was(study: tuple[Path, dict]) -> None
                 assert abs(t["reading_peak"] - min(t["peak_pressure"], 127)) < 12
             if t["bruised"]:
                 assert f"| {name} | {t['cycle']} | {t['lettuce']} |" in md
+            # the grip guard's count and the highest reading it saw (it watches from the
+            # close's end to the release: a head carried to the place point was seen)
+            assert t["hold_reliefs"] >= 0 and 0.0 <= t["hold_peak"] <= 127.0
+            if t["outcome"] == "success":
+                assert t["hold_peak"] > 0.0, (name, t["cycle"])
 
 
 def test_peak_lines_and_phase_at_explain_a_bruise() -> None:
@@ -128,7 +133,10 @@ def test_peak_lines_and_phase_at_explain_a_bruise() -> None:
                                                                          False}]}}})
     assert len(lines) == 3  # header, rule, the one bruised row
     assert lines[2] == ("| learned, no filter | 28 | 6 | 81 | 680 at 5.25 s, lift, finger 3 "
-                        "sensor 6 | held | no | 127 at 5.25 s, lift, finger 3 sensor 6 |")
+                        "sensor 6 | held | no | 127 at 5.25 s, lift, finger 3 sensor 6 | — |")
+    guarded = peak_lines({"fig7": {"x": {"trials": [{**row, "hold_reliefs": 2,
+                                                      "hold_peak": 118.4}]}}})
+    assert guarded[2].endswith("| 127 at 5.25 s, lift, finger 3 sensor 6 | 2, 118 |")
     assert peak_lines({"fig7": {"x": {"trials": [{**row, "bruised": False}]}}}) == [
         "No cycle bruised a head."]
 
