@@ -22,6 +22,7 @@ from cellctl.core.aio import wait_for
 from cellctl.core.bus import BusConfig, open_session
 from cellctl.core.errors import CellError
 from drivers.sim.lettuce import LettucePose
+from drivers.sim.truth import Truth
 
 #: failure causes, in the order the report lists them (paper §VI: orientation, bad grip/slip)
 CAUSES = ("success", "bruised", "wrong_end", "orientation", "position", "slip", "missed",
@@ -146,12 +147,11 @@ def phase_at(timeline: list[tuple[float, str]], t: float) -> str:
     return state
 
 
-def peak_fields(truth: Any, timeline: list[tuple[float, str]]) -> dict[str, Any]:
+def peak_fields(truth: Truth, timeline: list[tuple[float, str]]) -> dict[str, Any]:
     """Trial fields of the scene's true and reported peaks (``Truth.peak``,
     ``Truth.reading_peak``), times from the scene's start, phases from ``timeline``."""
     out: dict[str, Any] = {}
-    pk, rd = getattr(truth, "peak", None), getattr(truth, "reading_peak", None)
-    t0 = float(getattr(truth, "started", 0.0))
+    pk, rd, t0 = truth.peak, truth.reading_peak, truth.started
     if pk is not None:
         out.update(peak_t=pk.t - t0, peak_phase=phase_at(timeline, pk.t),
                    peak_world_state=pk.world_state, peak_finger=pk.finger,
